@@ -59,7 +59,7 @@ def _allowed_keys(node: Any, full_key: str) -> list[str]:
             parent = parent[part]
         else:
             break
-    return sorted(str(k) for k in parent.keys()) if isinstance(parent, DictConfig) else []
+    return sorted(str(k) for k in parent) if isinstance(parent, DictConfig) else []
 
 
 def _explain(err: OmegaConfBaseException, base: DictConfig, origin: str) -> ConfigError:

@@ -15,7 +15,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-
 from d2p_rl.envs.config import ChannelConfig
 
 

@@ -12,12 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from d2p_rl.envs.regulation import FastRegulatedRoad
 from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
-
-from d2p_rl.envs.regulation import FastRegulatedRoad
 
 LANE_WIDTH = AbstractLane.DEFAULT_WIDTH  # [m]
 ACCESS_LENGTH = 100.0  # [m] length of highway-env's approach and exit lanes
@@ -186,10 +185,10 @@ class V2XWorld(IntersectionEnv):
         })
         return config
 
-    def _reset(self) -> None:
-        """Construction-time reset of the gymnasium base: only the road, populated later by a scenario."""
-        self._make_road()
-        self.controlled_vehicles = []
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[None, dict]:
+        """gymnasium's reset (called once by highway-env's constructor): an empty road, no observation."""
+        self.reset_world(0 if seed is None else seed)
+        return None, {}
 
     def _make_road(self) -> None:
         super()._make_road()
@@ -234,6 +233,13 @@ class V2XWorld(IntersectionEnv):
         self.road.vehicles.append(vru)
         self.vrus.append(vru)
         return vru
+
+    def release(self, ego: EgoVehicle) -> None:
+        """A connected vehicle whose route ended leaves the scene; a wreck stays until it is cleared."""
+        if ego in self.controlled_vehicles:
+            self.controlled_vehicles.remove(ego)
+        if not ego.crashed:
+            self.remove(ego)
 
     def remove(self, vehicle: Vehicle) -> None:
         if vehicle in self.road.vehicles:

@@ -1,0 +1,119 @@
+"""``d2p-rl`` command line: a registry of subcommands, each a thin call into a library function.
+
+Every command has the same shape (DESIGN section 1)::
+
+    d2p-rl CMD [--config NAME|PATH] [--out DIR] [key=value ...]
+
+NAME is a YAML file under ``configs/<CMD>/`` (``default`` when omitted; every command ships ``smoke``),
+and ``key=value`` overrides are checked against the command's typed schema. Commands with a target
+(``bench env``, ``bench planner``) read ``configs/bench/<target>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from d2p_rl.config import ConfigError, load_config
+
+
+@dataclass(frozen=True)
+class Command:
+    """A registered subcommand: its config schema and runner, as ``module:attribute`` paths.
+
+    The runner is called as ``runner(cfg, out=Path | None)`` and returns a JSON-able summary.
+    Paths are imported lazily so that ``d2p-rl --help`` stays fast.
+    """
+
+    help: str
+    schema: str
+    runner: str
+    config_dir: str
+
+
+COMMANDS: dict[str, Command] = {
+    "render": Command("write a GIF/MP4 of an episode (top-down view, optional rasters)",
+                      "d2p_rl.envs.render:RenderConfig", "d2p_rl.envs.render:render_episode", "render"),
+    "bench env": Command("steps/s of stock highway-env vs ours, with our per-step breakdown",
+                         "d2p_rl.envs.bench:BenchEnvConfig", "d2p_rl.envs.bench:bench_env", "bench/env"),
+    "bench planner": Command("per-stage planner latency and training samples/s per model config",
+                             "d2p_rl.model.bench:BenchPlannerConfig", "d2p_rl.model.bench:bench_planner",
+                             "bench/planner"),
+}
+
+
+def _resolve(path: str):
+    module, attr = path.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def available_commands() -> dict[str, Command]:
+    """Registered commands whose implementation is importable (only commands that work are listed)."""
+    out = {}
+    for name, cmd in COMMANDS.items():
+        module = cmd.runner.split(":")[0]
+        try:
+            if importlib.util.find_spec(module) is not None:
+                out[name] = cmd
+        except ModuleNotFoundError:
+            continue
+    return out
+
+
+def build_parser(commands: dict[str, Command]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="d2p-rl", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="CMD")
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for name, cmd in commands.items():
+        head, _, target = name.partition(" ")
+        if target:
+            if head not in groups:
+                p = sub.add_parser(head, help=f"{head} targets: see 'd2p-rl {head} -h'")
+                groups[head] = p.add_subparsers(dest="target", metavar="TARGET")
+            p = groups[head].add_parser(target, help=cmd.help)
+        else:
+            p = sub.add_parser(name, help=cmd.help)
+        p.add_argument("--config", default=None, help="config NAME under configs/ or a YAML path "
+                       "(default: default)")
+        p.add_argument("--out", default=None, type=Path, help="output directory or file")
+        p.add_argument("overrides", nargs="*", help="key=value overrides checked against the schema")
+    return parser
+
+
+def run_command(name: str, config: str | None = None, overrides: Sequence[str] = (),
+                out: Path | None = None):
+    """Load ``name``'s config and call its runner; what the CLI and tests both use."""
+    cmd = COMMANDS[name]
+    cfg = load_config(_resolve(cmd.schema), cmd.config_dir, config, overrides)
+    return _resolve(cmd.runner)(cfg, out=out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    commands = available_commands()
+    parser = build_parser(commands)
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    name = args.command + (f" {args.target}" if getattr(args, "target", None) else "")
+    if name not in commands:
+        parser.parse_args([args.command, "-h"])
+        return 2
+    try:
+        run_command(name, args.config, args.overrides, args.out)
+    except ConfigError as err:
+        print(f"d2p-rl {name}: config error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"d2p-rl {name}: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

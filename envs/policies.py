@@ -1,0 +1,55 @@
+"""Scripted vehicle policies for smoke runs and baselines, chosen by name from ``POLICIES``.
+
+A policy sees the env (privileged state) and the observations, and returns actions for the live
+vehicles; the RSU keeps its scripted default (send everything) unless a policy says otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from d2p_rl import spaces as S
+from d2p_rl.geometry import world_to_frame
+
+
+class Policy(Protocol):
+    def reset(self, env) -> None: ...
+
+    def act(self, env, observations: dict) -> dict[str, np.ndarray]: ...
+
+
+class IdlePolicy:
+    """Stand still: every waypoint at the ego's position."""
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, env, observations: dict) -> dict[str, np.ndarray]:
+        return {a: np.zeros((S.T_FUTURE, 2), np.float32) for a in env.agents if a in env.vehicles}
+
+
+class RoutePolicy:
+    """Waypoints along the own route at a constant speed, ignoring everyone else."""
+
+    def __init__(self, speed: float = 7.0) -> None:
+        self.speed = speed  # [m/s]
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, env, observations: dict) -> dict[str, np.ndarray]:
+        out = {}
+        steps = np.arange(1, S.T_FUTURE + 1) * S.POLICY_DT * self.speed
+        for a in env.agents:
+            if a not in env.vehicles:
+                continue
+            v = env.vehicles[a]
+            pts = np.array([v.route.point_at(v.score.progress + d) for d in steps])
+            out[a] = world_to_frame(pts, env._pose(v.ego)).astype(np.float32)
+        return out
+
+
+POLICIES: dict[str, Callable[[], Policy]] = {"idle": IdlePolicy, "route": RoutePolicy}

@@ -1,0 +1,14 @@
+# Per-stage planner latency (the paper's table) and training throughput of the CPU default and the
+# paper-size planner. On a 2-core CPU the paper-size training measurement takes a few minutes.
+models: [default, paper]
+batch_sizes: [1]
+n_vehicles: 3
+warmup: 10
+iters: 50
+trim: 0.1
+train_batch: 64
+train_warmup: 2
+train_iters: 5
+device: auto
+threads: null
+seed: 0

@@ -1,0 +1,63 @@
+"""BEV encoder per agent type and the occupancy maps that go with it.
+
+The paper's BEV encoder is a frozen pretrained LiDAR encoder (LSS / BEVFormer style) producing C
+feature channels per frame; ours reads the env's rasters (``d2p_rl.spaces``) with a small CNN trained
+end to end. The occupancy maps O of the MotionNetwork input (paper: T x 6 x H x W) are the raster's
+object layers area-pooled to the feature grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from d2p_rl.model.config import EncoderConfig
+from d2p_rl.model.layers import conv_stage
+
+
+def raster_to_float(x: torch.Tensor) -> torch.Tensor:
+    """uint8 raster in [0, 255] -> float in [0, 1] (the contract of ``d2p_rl.spaces``)."""
+    return x.float() / 255.0
+
+
+class BEVEncoder(nn.Module):
+    """Per-frame CNN: (B, T, C_raw, H, W) float -> (B, T, C, H / s, W / s), s = prod(strides)."""
+
+    def __init__(self, cfg: EncoderConfig, in_channels: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = in_channels
+        for c_out, stride in zip(cfg.channels, cfg.strides):
+            layers += [conv_stage(c_in, c_out, stride), nn.ReLU()]
+            c_in = c_out
+        self.net = nn.Sequential(*layers)
+        self.out_channels = c_in
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C, H, W = x.shape
+        y = self.net(x.reshape(B * T, C, H, W))  # (B*T, C', h, w)
+        return y.reshape(B, T, *y.shape[1:])  # (B, T, C', h, w)
+
+
+class Occupancy(nn.Module):
+    """Selects the named raster layers and area-pools them to the feature grid:
+    (B, T, C_raw, H, W) -> (B, T, n_occ, H / factor, W / factor)."""
+
+    def __init__(self, channel_names: Sequence[str], selected: Sequence[str], factor: int) -> None:
+        super().__init__()
+        self.register_buffer(
+            "index",
+            torch.tensor([list(channel_names).index(c) for c in selected], dtype=torch.long),
+            persistent=False,
+        )
+        self.factor = factor
+        self.out_channels = len(selected)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C, H, W = x.shape
+        occ = x.index_select(2, self.index).reshape(B * T, self.out_channels, H, W)  # (B*T, n_occ, H, W)
+        occ = F.avg_pool2d(occ, self.factor)  # (B*T, n_occ, h, w)
+        return occ.reshape(B, T, *occ.shape[1:])  # (B, T, n_occ, h, w)

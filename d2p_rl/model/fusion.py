@@ -1,0 +1,323 @@
+"""Where the RSU's information meets the ego's: the four fusion strategies the planner is built from.
+
+Each strategy turns a batch of vehicle observations (``d2p_rl.spaces`` shapes) into context tokens for
+the planning head, and splits the RSU side into ``encode_road`` (the part that depends only on the RSU
+message, computed once and reused for every vehicle that received it) and ``forward`` (the per-vehicle
+part: pose warp onwards). Picked by ``PlannerConfig.fusion`` from :data:`FUSIONS`:
+
+- ``planning`` (D2P, the paper): two streams. Road: encoder -> purification -> MotionNetwork in the RSU
+  frame -> warp into the ego grid -> road tokenizer; ego: encoder -> MotionNetwork -> ego tokenizer. The
+  decoder fuses the token sets. The road MotionNetwork runs in the RSU frame, before the warp (DESIGN
+  section 4 lists warp before MotionNetwork): the RSU is static, so its history is already aligned in its
+  own frame, pose noise then only moves the finished motion map, and the whole road stream up to the warp
+  is shared by every vehicle receiving the same message.
+- ``perception`` (CoDriving-like): warped road features are fused into the ego BEV features with fixed
+  learned per-channel weights, normalised over the agents that cover each cell; one stream after that.
+- ``late``: RSU object layers (vehicles, VRUs, vx, vy) are warped into the ego raster and merged; one
+  stream.
+- ``none``: the ego stream alone (single-agent baseline).
+
+``rsu_valid = 0`` removes the road contribution exactly: the pose is zeroed before warping (garbage or
+NaN poses cannot leak), warped maps are zeroed, road tokens are masked out of every attention key, and
+perception-stage weights fall back to the ego alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from d2p_rl import spaces
+from d2p_rl.model.config import EncoderConfig, PlannerConfig
+from d2p_rl.model.decoder import EGO, ROAD
+from d2p_rl.model.encoder import BEVEncoder, Occupancy, raster_to_float
+from d2p_rl.model.layers import output_size
+from d2p_rl.model.motion import MotionNetwork
+from d2p_rl.model.purify import PURIFIERS, NoPurification
+from d2p_rl.model.tokenizer import FlexibleTokenizer, TokenizerOut
+from d2p_rl.model.warp import PoseWarp
+
+VELOCITY_ZERO = 128.0 / 255.0
+"""Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
+
+
+class StreamTokens(NamedTuple):
+    """tokens (B, n, d); mask (B, n) bool, True = valid; types (n,) EGO / ROAD; router outputs by
+    tokenizer name: logits (B, k, E) and expert indices (B, k, top_k)."""
+
+    tokens: torch.Tensor
+    mask: torch.Tensor
+    types: torch.Tensor
+    router_logits: dict[str, torch.Tensor]
+    expert_indices: dict[str, torch.Tensor]
+
+
+def _router(outs: Mapping[str, TokenizerOut]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    logits = {name: o.router_logits for name, o in outs.items() if o.router_logits is not None}
+    experts = {name: o.expert_indices for name, o in outs.items() if o.expert_indices is not None}
+    return logits, experts
+
+
+def rsu_link(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """valid (B,) bool from ``rsu_valid``, and ``rsu_pose`` (B, 3) zeroed where not valid (so a garbage or
+    NaN pose of a missing message cannot reach the warp)."""
+    valid = obs["rsu_valid"].reshape(-1) > 0.5  # (B,)
+    pose = torch.where(valid[:, None], obs["rsu_pose"], torch.zeros_like(obs["rsu_pose"]))  # (B, 3)
+    return valid, pose
+
+
+class Stream(nn.Module):
+    """Per-agent-type front end: raster (B, T, C_raw, H, W) float -> [features; occupancy] maps
+    (B, T, C + n_occ, h, w); ``purify`` acts on the features only."""
+
+    def __init__(
+        self,
+        cfg_encoder: EncoderConfig,
+        channel_names: Sequence[str],
+        occupancy: Sequence[str],
+        purify: nn.Module,
+    ) -> None:
+        super().__init__()
+        self.encoder = BEVEncoder(cfg_encoder, len(channel_names))
+        factor = 1
+        for s in cfg_encoder.strides:
+            factor *= s
+        self.occupancy = Occupancy(channel_names, occupancy, factor)
+        self.purify = purify
+        self.out_channels = self.encoder.out_channels + self.occupancy.out_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C, H, W = x.shape
+        f = self.purify(self.encoder(x))  # (B, T, C', h, w)
+        return torch.cat([f, self.occupancy(x)], dim=2)  # (B, T, C' + n_occ, h, w)
+
+
+def _grid_sizes(cfg: PlannerConfig) -> dict[str, tuple[int, int]]:
+    """Map sizes of both streams after the encoder and after the MotionNetwork."""
+    sizes = {}
+    for name, grid, enc, mot in (
+        ("ego", spaces.EGO_GRID, cfg.ego_encoder, cfg.ego_motion),
+        ("road", spaces.RSU_GRID, cfg.road_encoder, cfg.road_motion),
+    ):
+        h = output_size(grid.height, enc.strides, f"{name}_encoder (height {grid.height})")
+        w = output_size(grid.width, enc.strides, f"{name}_encoder (width {grid.width})")
+        sizes[f"{name}_features"] = (h, w)
+        sizes[f"{name}_motion"] = (
+            output_size(h, mot.strides, f"{name}_motion (height {h})"),
+            output_size(w, mot.strides, f"{name}_motion (width {w})"),
+        )
+    return sizes
+
+
+class EgoStream(nn.Module):
+    """Ego raster (float) -> ego tokens: encoder -> MotionNetwork -> FlexibleTokenizer."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        sizes = _grid_sizes(cfg)
+        self.stream = Stream(
+            cfg.ego_encoder, spaces.EGO_CHANNELS, cfg.ego_motion.occupancy, NoPurification(cfg.purify, 0)
+        )
+        self.motion = MotionNetwork(cfg.ego_motion, self.stream.out_channels, cfg.t_hist)
+        self.tokenizer = FlexibleTokenizer(
+            cfg.ego_tokenizer, self.motion.out_channels, cfg.d_model, *sizes["ego_motion"]
+        )
+        self.n_tokens = cfg.ego_tokenizer.n_tokens
+
+    def forward(self, bev: torch.Tensor) -> TokenizerOut:
+        return self.tokenizer(self.motion(self.stream(bev)))
+
+
+class PlanningFusion(nn.Module):
+    """D2P: separate ego and road streams; fusion is left to the planning head's attention."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        sizes = _grid_sizes(cfg)
+        self.ego = EgoStream(cfg)
+        self.road_stream = Stream(
+            cfg.road_encoder,
+            spaces.RSU_CHANNELS,
+            cfg.road_motion.occupancy,
+            PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]),
+        )
+        self.road_motion = MotionNetwork(cfg.road_motion, self.road_stream.out_channels, cfg.t_hist)
+        self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, cfg.warp.mode)
+        self.ego_size = sizes["ego_motion"]
+        self.road_tokenizer = FlexibleTokenizer(
+            cfg.road_tokenizer, self.road_motion.out_channels, cfg.d_model, *self.ego_size
+        )
+        self.age = nn.Linear(1, cfg.d_model)
+        k_e, k_r = cfg.ego_tokenizer.n_tokens, cfg.road_tokenizer.n_tokens
+        self.n_tokens = k_e + k_r
+        self.register_buffer("types", torch.tensor([EGO] * k_e + [ROAD] * k_r), persistent=False)
+
+    def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
+        """RSU rasters (B_r, T, C, H, W) uint8 -> motion features in the RSU frame (B_r, C_m, h, w)."""
+        return self.road_motion(self.road_stream(raster_to_float(rsu_bev)))
+
+    def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
+        B = obs["bev"].shape[0]
+        valid, pose = rsu_link(obs)
+        ego = self.ego(raster_to_float(obs["bev"]))  # tokens (B, k_e, d)
+        road_map = self.warp(road, pose, self.ego_size)  # (B, C_m, h, w) in the ego grid
+        road_map = torch.where(valid[:, None, None, None], road_map, torch.zeros_like(road_map))
+        rd = self.road_tokenizer(road_map)  # tokens (B, k_r, d)
+        age = torch.where(
+            valid, obs["rsu_age"].reshape(B), torch.zeros_like(valid, dtype=rd.tokens.dtype)
+        )  # (B,)
+        road_tokens = rd.tokens + self.age(age[:, None])[:, None, :]  # (B, k_r, d)
+        k_e, k_r = ego.tokens.shape[1], road_tokens.shape[1]
+        mask = torch.cat([valid.new_ones(B, k_e), valid[:, None].expand(B, k_r)], dim=1)  # (B, k_e + k_r)
+        logits, experts = _router({"ego": ego, "road": rd})
+        return StreamTokens(torch.cat([ego.tokens, road_tokens], dim=1), mask, self.types, logits, experts)
+
+
+class NoFusion(nn.Module):
+    """Single-agent baseline: the ego stream only; the RSU observation is ignored."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        self.ego = EgoStream(cfg)
+        self.n_tokens = self.ego.n_tokens
+        self.register_buffer("types", torch.tensor([EGO] * self.n_tokens), persistent=False)
+
+    def encode_road(self, rsu_bev: torch.Tensor | None) -> None:
+        return None
+
+    def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor | None) -> StreamTokens:
+        B = obs["bev"].shape[0]
+        ego = self.ego(raster_to_float(obs["bev"]))
+        logits, experts = _router({"ego": ego})
+        mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
+        return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+
+
+class LateFusion(nn.Module):
+    """Late (object-level) fusion: RSU object layers are warped into the ego raster and merged.
+
+    Object layers merge by max; velocity layers (assumed in the RSU frame's axes, as every raster is in
+    its own frame) are rotated into the ego axes and used where the RSU sees an object the ego does not.
+    Then the single ego stream runs on the merged raster.
+    """
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        lc = cfg.late
+        self.ego = EgoStream(cfg)
+        self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, lc.warp_mode)
+        rsu_names = list(lc.object_channels) + list(lc.velocity_channels)
+        self.register_buffer(
+            "rsu_index", torch.tensor([spaces.RSU_CHANNELS.index(c) for c in rsu_names]), persistent=False
+        )
+        self.register_buffer(
+            "obj_index",
+            torch.tensor([spaces.EGO_CHANNELS.index(c) for c in lc.object_channels]),
+            persistent=False,
+        )
+        self.register_buffer(
+            "vel_index",
+            torch.tensor([spaces.EGO_CHANNELS.index(c) for c in lc.velocity_channels]),
+            persistent=False,
+        )
+        self.n_obj = len(lc.object_channels)
+        self.size = spaces.EGO_GRID.shape
+        self.n_tokens = self.ego.n_tokens
+        self.register_buffer("types", torch.tensor([EGO] * self.n_tokens), persistent=False)
+
+    def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
+        """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers as float (B_r, T, n, H, W)."""
+        return raster_to_float(rsu_bev.index_select(2, self.rsu_index))
+
+    def merge(
+        self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
+    ) -> torch.Tensor:
+        """Ego raster (B, T, C, H, W) float + RSU layers (B_r, T, n, H_r, W_r) -> merged ego raster."""
+        B, T, C, H, W = bev.shape
+        Br, _, n, Hr, Wr = road.shape
+        warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size).reshape(B, T, n, H, W)
+        warped = torch.where(valid[:, None, None, None, None], warped, torch.zeros_like(warped))
+        obj_r, vel_r = (
+            warped[:, :, : self.n_obj],
+            warped[:, :, self.n_obj :] - VELOCITY_ZERO,
+        )  # (B, T, n_obj|2, H, W)
+        c, s = torch.cos(pose[:, 2]).reshape(B, 1, 1, 1), torch.sin(pose[:, 2]).reshape(B, 1, 1, 1)
+        vx = c * vel_r[:, :, 0] - s * vel_r[:, :, 1]  # (B, T, H, W): RSU axes -> ego axes
+        vy = s * vel_r[:, :, 0] + c * vel_r[:, :, 1]  # (B, T, H, W)
+        vel_r = torch.stack([vx, vy], dim=2) + VELOCITY_ZERO  # (B, T, 2, H, W)
+        obj_e = bev.index_select(2, self.obj_index)  # (B, T, n_obj, H, W)
+        rsu_only = (obj_r.amax(2, keepdim=True) > 0.5) & (
+            obj_e.amax(2, keepdim=True) <= 0.5
+        )  # (B, T, 1, H, W)
+        vel = torch.where(rsu_only, vel_r, bev.index_select(2, self.vel_index))  # (B, T, 2, H, W)
+        merged = bev.index_copy(2, self.obj_index, torch.maximum(obj_e, obj_r))
+        return merged.index_copy(2, self.vel_index, vel)  # (B, T, C, H, W)
+
+    def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
+        B = obs["bev"].shape[0]
+        valid, pose = rsu_link(obs)
+        ego = self.ego(self.merge(raster_to_float(obs["bev"]), road, valid, pose))
+        logits, experts = _router({"ego": ego})
+        mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
+        return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+
+
+class PerceptionFusion(nn.Module):
+    """CoDriving-like perception-stage fusion with fixed (input-independent) learned weights.
+
+    Per channel c of the [features; occupancy] maps, weights w_ego[c], w_road[c] = exp(logits); at each
+    cell the fused map is (w_ego x_ego + w_road m x_road) / (w_ego + w_road m), m = coverage of the cell
+    by the warped RSU window (0 everywhere when ``rsu_valid = 0``, leaving the ego map unchanged). One
+    MotionNetwork and one tokenizer (named ``ego``) follow.
+    """
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        sizes = _grid_sizes(cfg)
+        self.ego = EgoStream(cfg)
+        self.road_stream = Stream(
+            cfg.road_encoder,
+            spaces.RSU_CHANNELS,
+            cfg.road_motion.occupancy,
+            PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]),
+        )
+        self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, cfg.warp.mode)
+        self.size = sizes["ego_features"]
+        self.logits = nn.Parameter(torch.zeros(2, self.ego.stream.out_channels))
+        self.n_tokens = self.ego.n_tokens
+        self.register_buffer("types", torch.tensor([EGO] * self.n_tokens), persistent=False)
+
+    def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
+        """RSU rasters (B_r, T, C, H, W) uint8 -> RSU-frame [features; occupancy] (B_r, T, C', h, w)."""
+        return self.road_stream(raster_to_float(rsu_bev))
+
+    def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
+        B = obs["bev"].shape[0]
+        Br, T, C, h, w = road.shape
+        valid, pose = rsu_link(obs)
+        ego_f = self.ego.stream(raster_to_float(obs["bev"]))  # (B, T, C, H, W)
+        H, W = self.size
+        road_f = self.warp(road.reshape(Br, T * C, h, w), pose, self.size).reshape(B, T, C, H, W)
+        cover = self.warp(road.new_ones(1, 1, h, w), pose, self.size)  # (B, 1, H, W)
+        cover = torch.where(valid[:, None, None, None], cover, torch.zeros_like(cover))[
+            :, None
+        ]  # (B, 1, 1, H, W)
+        road_f = torch.where(cover > 0, road_f, torch.zeros_like(road_f))
+        w_ego, w_road = self.logits.exp()[:, None, :, None, None]  # (1, C, 1, 1) each
+        fused = (w_ego * ego_f + w_road * cover * road_f) / (w_ego + w_road * cover)  # (B, T, C, H, W)
+        ego = self.ego.tokenizer(self.ego.motion(fused))
+        logits, experts = _router({"ego": ego})
+        mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
+        return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+
+
+FUSIONS: dict[str, type[nn.Module]] = {
+    "planning": PlanningFusion,
+    "perception": PerceptionFusion,
+    "late": LateFusion,
+    "none": NoFusion,
+}
+"""``PlannerConfig.fusion`` -> fusion strategy."""

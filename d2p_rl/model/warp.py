@@ -1,0 +1,81 @@
+"""Warping road-frame maps into the ego frame from ``rsu_pose`` (affine_grid + grid_sample).
+
+Conventions (``d2p_rl.geometry``): ``rsu_pose = (x, y, yaw)`` is the RSU frame's origin and heading in
+the ego frame, x forward, y left, yaw counter-clockwise; a point p_rsu maps to
+p_ego = t + R(yaw) p_rsu. In a :class:`~d2p_rl.geometry.RasterGrid`, row r covers
+x = x_max - (r + 0.5) res and column c covers y = y_max - (c + 0.5) res. A feature map made by
+:func:`~d2p_rl.model.layers.conv_stage` strides spans the same metric window at a coarser res, so the
+affine map between normalised coordinates does not depend on the map's resolution.
+
+With ``align_corners=False``, pixel centres sit at normalised u = (2 c + 1) / W - 1 (columns) and
+v = (2 r + 1) / H - 1 (rows), so in metres x = x_c - v h_x and y = y_c - u h_y, where (x_c, y_c) is the
+grid's centre and (h_x, h_y) its half extents. Cells of the ego grid outside the RSU window read zeros.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from d2p_rl.geometry import RasterGrid
+
+
+def _normalised_to_metric(grid: RasterGrid) -> torch.Tensor:
+    """3x3 matrix: (u, v, 1) normalised grid coordinates -> (x, y, 1) metres in the grid's frame."""
+    xc, yc = (grid.x_max + grid.x_min) / 2, (grid.y_max + grid.y_min) / 2
+    hx, hy = (grid.x_max - grid.x_min) / 2, (grid.y_max - grid.y_min) / 2
+    return torch.tensor([[0.0, -hx, xc], [-hy, 0.0, yc], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _metric_to_normalised(grid: RasterGrid) -> torch.Tensor:
+    """Inverse of :func:`_normalised_to_metric`: u = (y_c - y) / h_y, v = (x_c - x) / h_x."""
+    xc, yc = (grid.x_max + grid.x_min) / 2, (grid.y_max + grid.y_min) / 2
+    hx, hy = (grid.x_max - grid.x_min) / 2, (grid.y_max - grid.y_min) / 2
+    return torch.tensor(
+        [[0.0, -1.0 / hy, yc / hy], [-1.0 / hx, 0.0, xc / hx], [0.0, 0.0, 1.0]], dtype=torch.float64
+    )
+
+
+def pose_to_theta(pose: torch.Tensor, src: RasterGrid, dst: RasterGrid) -> torch.Tensor:
+    """``affine_grid`` matrices (B, 2, 3): dst-grid normalised coords -> src-grid normalised coords.
+
+    pose: (B, 3) the src frame's (x, y, yaw) in the dst frame (for the RSU: ``rsu_pose``).
+    """
+    B = pose.shape[0]
+    p = pose.double()
+    c, s = torch.cos(p[:, 2]), torch.sin(p[:, 2])  # (B,)
+    tx, ty = p[:, 0], p[:, 1]
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    # dst metres -> src metres: p_src = R(yaw)^T (p_dst - t)
+    to_src = torch.stack(
+        [
+            torch.stack([c, s, -(c * tx + s * ty)], dim=-1),
+            torch.stack([-s, c, s * tx - c * ty], dim=-1),
+            torch.stack([zero, zero, one], dim=-1),
+        ],
+        dim=1,
+    )  # (B, 3, 3)
+    dst_in = _normalised_to_metric(dst).to(p.device)  # (3, 3)
+    src_out = _metric_to_normalised(src).to(p.device)  # (3, 3)
+    theta = src_out @ to_src @ dst_in  # (B, 3, 3)
+    return theta[:, :2].to(pose.dtype).reshape(B, 2, 3)  # (B, 2, 3)
+
+
+class PoseWarp(nn.Module):
+    """Resamples src-frame maps (B or 1, C, h, w) into the dst grid (B, C, H, W) given (B, 3) poses.
+
+    A batch of one src map is shared by every pose (one RSU message reused for several vehicles).
+    """
+
+    def __init__(self, src: RasterGrid, dst: RasterGrid, mode: str = "bilinear") -> None:
+        super().__init__()
+        self.src, self.dst, self.mode = src, dst, mode
+
+    def forward(self, x: torch.Tensor, pose: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        B = pose.shape[0]
+        Bx, C, h, w = x.shape
+        theta = pose_to_theta(pose, self.src, self.dst)  # (B, 2, 3)
+        grid = F.affine_grid(theta, [B, C, *size], align_corners=False)  # (B, H, W, 2)
+        x = x.expand(B, C, h, w) if Bx != B else x
+        return F.grid_sample(x, grid, mode=self.mode, padding_mode="zeros", align_corners=False)

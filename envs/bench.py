@@ -19,13 +19,13 @@ from pathlib import Path
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers the stock envs)
 import numpy as np
+from tqdm import tqdm
+
+from d2p_rl.config import check_range
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.core import V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.regulation import FastRegulatedRoad
-from tqdm import tqdm
-
-from d2p_rl.config import check_range
 
 
 @dataclass

@@ -15,6 +15,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+
 from d2p_rl.envs.config import ChannelConfig
 
 

@@ -83,9 +83,11 @@ class WaypointFollower:
         self._t = 0.0
 
     def desired_speed(self) -> float:
-        """Speed the plan asks for at the current time: mean segment speed around ``t``."""
-        path = self._world_path
-        seg = np.linalg.norm(np.diff(path, axis=0), axis=1) / POLICY_DT  # (T_f,) [m/s]
+        """Speed the plan asks for at the current time: the mean speed between consecutive waypoints
+        around ``t``. The segment from the vehicle to the first waypoint is left out, as TCP does, so a
+        lateral offset from the plan does not read as a speed demand."""
+        wps = self._world_path[1:]
+        seg = np.linalg.norm(np.diff(wps, axis=0), axis=1) / POLICY_DT  # (T_f - 1,) [m/s]
         i = min(int(self._t / POLICY_DT), len(seg) - 1)
         return float(seg[i: i + 2].mean())
 
@@ -104,7 +106,9 @@ class WaypointFollower:
         dist = np.linalg.norm(local, axis=1)
         aim_dist = max(cfg.aim_min, cfg.aim_time * max(speed, v_des))
         ahead = np.nonzero((dist >= aim_dist) & (local[:, 0] > 0.0))[0]
-        if len(ahead) and v_des >= cfg.stop_speed:
+        if not len(ahead):  # a short plan: aim at its farthest point still ahead of the vehicle
+            ahead = np.nonzero(local[:, 0] > 0.5)[0][::-1]
+        if len(ahead) and speed > 0.05:
             aim = local[ahead[0]]
             heading_error = math.atan2(aim[1], aim[0])  # > 0: aim lies to the left
             steer_left = float(np.clip(self.turn_pid(heading_error), -cfg.max_steer, cfg.max_steer))

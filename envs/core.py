@@ -19,6 +19,11 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces as gspaces
+from pettingzoo import ParallelEnv
+
+from d2p_rl import spaces as S
+from d2p_rl.config import merge_config
 from d2p_rl.envs.channel import V2XChannel
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FollowerConfig, WaypointFollower
@@ -34,11 +39,6 @@ from d2p_rl.envs.world import (
     corner_buildings,
     exit_for,
 )
-from gymnasium import spaces as gspaces
-from pettingzoo import ParallelEnv
-
-from d2p_rl import spaces as S
-from d2p_rl.config import merge_config
 from d2p_rl.geometry import relative_pose, world_to_frame
 
 RSU_POSE = (0.0, 0.0, -np.pi / 2)  # world pose of the RSU: at the centre, its frame's forward is screen-up

@@ -52,4 +52,10 @@ class RoutePolicy:
         return out
 
 
-POLICIES: dict[str, Callable[[], Policy]] = {"idle": IdlePolicy, "route": RoutePolicy}
+def _expert() -> Policy:
+    from d2p_rl.envs.expert import ExpertPolicy
+
+    return ExpertPolicy()
+
+
+POLICIES: dict[str, Callable[[], Policy]] = {"idle": IdlePolicy, "route": RoutePolicy, "expert": _expert}

@@ -13,15 +13,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from d2p_rl.envs.config import ChannelConfig, EnvConfig
-from d2p_rl.envs.core import RSU_POSE, V2XParallelEnv
-from d2p_rl.envs.policies import POLICIES
-from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser
 from PIL import Image, ImageDraw
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
 from d2p_rl.config import check_choice, check_range, to_yaml
+from d2p_rl.envs.config import ChannelConfig, EnvConfig
+from d2p_rl.envs.core import RSU_POSE, V2XParallelEnv
+from d2p_rl.envs.policies import POLICIES
+from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser
 from d2p_rl.geometry import RasterGrid, frame_to_world, world_to_frame
 
 COLORS = {

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from d2p_rl.envs.world import ACCESS_LENGTH, LANE_WIDTH, MANEUVERS, OUTER_DISTANCE, exit_for
 
 NOMINAL_SPEED = 8.0  # [m/s] the speed at which a vehicle is assumed to approach when timing challengers

@@ -59,6 +59,7 @@ class RouteScore:
     blocked_speed: float  # [m/s]
     route_deviation: float  # [m]
     progress: float = 0.0  # [m] furthest arclength reached
+    position_s: float = 0.0  # [m] arclength of the vehicle's current projection on the route
     distance_driven: float = 0.0  # [m]
     infractions: list[str] = field(default_factory=list)
     status: str = "running"
@@ -98,6 +99,7 @@ class RouteScore:
         window = 40  # segments searched around the last match: routes never jump that far in one step
         s, dist, self._segment = project_on_polyline(self.polyline, self.cumlen, np.asarray(position),
                                                      max(0, self._segment - 4), self._segment + window)
+        self.position_s = s
         self.distance_driven += max(0.0, speed) * dt
         gained = s - self.progress
         if gained > 0:

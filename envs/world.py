@@ -12,11 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from d2p_rl.envs.regulation import FastRegulatedRoad
 from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
+
+from d2p_rl.envs.regulation import FastRegulatedRoad
 
 LANE_WIDTH = AbstractLane.DEFAULT_WIDTH  # [m]
 ACCESS_LENGTH = 100.0  # [m] length of highway-env's approach and exit lanes
@@ -182,6 +183,9 @@ class V2XWorld(IntersectionEnv):
             "policy_frequency": 5,  # [Hz]
             "simulation_frequency": 15,  # [Hz]
             "other_vehicles_type": "d2p_rl.envs.world.BackgroundVehicle",
+            # IDM sees leaders on the next/previous lane of its route, so cars do not rear-end a vehicle
+            # that has just entered the intersection connector (stock leaves this off).
+            "neighbour_vehicles_connected_lanes": True,
         })
         return config
 

@@ -4,11 +4,11 @@ import math
 
 import numpy as np
 import pytest
+
+from d2p_rl import spaces as S
 from d2p_rl.envs import POLICIES, parallel_env
 from d2p_rl.envs.channel import V2XChannel, apply_transmit_mask
 from d2p_rl.envs.config import ChannelConfig
-
-from d2p_rl import spaces as S
 
 
 def _run(channel, steps=12, mask=None, seed=0):

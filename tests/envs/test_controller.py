@@ -3,10 +3,10 @@
 import math
 
 import numpy as np
-from d2p_rl.envs.controller import FollowerConfig, WaypointFollower
-from d2p_rl.envs.world import EgoVehicle, V2XWorld
 
 from d2p_rl import spaces as S
+from d2p_rl.envs.controller import FollowerConfig, WaypointFollower
+from d2p_rl.envs.world import EgoVehicle, V2XWorld
 from d2p_rl.geometry import world_to_frame
 
 

@@ -3,6 +3,7 @@
 import hashlib
 
 import numpy as np
+
 from d2p_rl.envs import POLICIES, parallel_env
 
 

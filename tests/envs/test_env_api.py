@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from d2p_rl.envs import POLICIES, SCENARIOS, parallel_env
 from pettingzoo.test import parallel_api_test
 
 from d2p_rl import spaces as S
+from d2p_rl.envs import POLICIES, SCENARIOS, parallel_env
 
 
 @pytest.mark.parametrize("n", [1, 2, 4])

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from d2p_rl.envs import parallel_env
-from d2p_rl.envs.render import RenderConfig
 
 from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, merge_config
+from d2p_rl.envs import parallel_env
+from d2p_rl.envs.render import RenderConfig
 
 
 def test_unknown_env_key_names_it_and_lists_allowed():

@@ -1,10 +1,10 @@
 """Occlusion inside the env: the building hides a cyclist from the ego but not from the RSU."""
 
 import numpy as np
-from d2p_rl.envs import parallel_env
-from d2p_rl.envs.core import RSU_POSE
 
 from d2p_rl import spaces as S
+from d2p_rl.envs import parallel_env
+from d2p_rl.envs.core import RSU_POSE
 
 
 def _scene(buildings: bool):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from d2p_rl.envs.scoring import PENALTIES, RouteScore, aggregate, driving_score, infraction_score
 
 

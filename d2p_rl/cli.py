@@ -16,8 +16,9 @@ import importlib
 import importlib.util
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from d2p_rl.config import ConfigError, load_config
 
@@ -26,14 +27,16 @@ from d2p_rl.config import ConfigError, load_config
 class Command:
     """A registered subcommand: its config schema and runner, as ``module:attribute`` paths.
 
-    The runner is called as ``runner(cfg, out=Path | None)`` and returns a JSON-able summary.
-    Paths are imported lazily so that ``d2p-rl --help`` stays fast.
+    The runner is called as ``runner(cfg, out=Path | None, **flags)`` and returns a JSON-able summary;
+    ``flags`` are the command's own options (``--resume``, ``--policy``...), given as argparse keyword
+    arguments keyed by the flag name. Paths are imported lazily so that ``d2p-rl --help`` stays fast.
     """
 
     help: str
     schema: str
     runner: str
     config_dir: str
+    flags: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 COMMANDS: dict[str, Command] = {
@@ -81,16 +84,23 @@ def build_parser(commands: dict[str, Command]) -> argparse.ArgumentParser:
         p.add_argument("--config", default=None, help="config NAME under configs/ or a YAML path "
                        "(default: default)")
         p.add_argument("--out", default=None, type=Path, help="output directory or file")
+        for flag, kwargs in cmd.flags.items():
+            p.add_argument(flag, **kwargs)
         p.add_argument("overrides", nargs="*", help="key=value overrides checked against the schema")
     return parser
 
 
 def run_command(name: str, config: str | None = None, overrides: Sequence[str] = (),
-                out: Path | None = None):
+                out: Path | None = None, **flags: Any):
     """Load ``name``'s config and call its runner; what the CLI and tests both use."""
     cmd = COMMANDS[name]
     cfg = load_config(_resolve(cmd.schema), cmd.config_dir, config, overrides)
-    return _resolve(cmd.runner)(cfg, out=out)
+    return _resolve(cmd.runner)(cfg, out=out, **flags)
+
+
+def _flag_values(cmd: Command, args: argparse.Namespace) -> dict[str, Any]:
+    return {flag.lstrip("-").replace("-", "_"): getattr(args, flag.lstrip("-").replace("-", "_"))
+            for flag in cmd.flags}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -105,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.parse_args([args.command, "-h"])
         return 2
     try:
-        run_command(name, args.config, args.overrides, args.out)
+        run_command(name, args.config, args.overrides, args.out, **_flag_values(commands[name], args))
     except ConfigError as err:
         print(f"d2p-rl {name}: config error: {err}", file=sys.stderr)
         return 2

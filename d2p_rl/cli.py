@@ -42,6 +42,13 @@ class Command:
 COMMANDS: dict[str, Command] = {
     "render": Command("write a GIF/MP4 of an episode (top-down view, optional rasters)",
                       "d2p_rl.envs.render:RenderConfig", "d2p_rl.envs.render:render_episode", "render"),
+    "evaluate": Command("closed-loop benchmark of a policy: DS/RC/IS per scenario, summary.json, routes.csv",
+                        "d2p_rl.evaluate:EvalConfig", "d2p_rl.evaluate:evaluate", "evaluate", flags={
+                            "--policy": {"default": None, "help": "a scripted policy: expert, route, idle"},
+                            "--benchmark": {"default": None, "help": "benchmark name in configs/eval/ or a path"},
+                            "--episodes": {"default": None, "type": int, "help": "repetitions of every route"},
+                            "--workers": {"default": None, "type": int, "help": "parallel processes"},
+                        }),
     "bench env": Command("steps/s of stock highway-env vs ours, with our per-step breakdown",
                          "d2p_rl.envs.bench:BenchEnvConfig", "d2p_rl.envs.bench:bench_env", "bench/env"),
     "bench planner": Command("per-stage planner latency and training samples/s per model config",

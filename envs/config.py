@@ -53,7 +53,7 @@ class EnvConfig:
     n_vehicles: int = 3  # connected automated vehicles (vehicle_0 .. vehicle_{N-1}), 1..4
     scenario: str = "occluded_crossing"  # a name in d2p_rl.envs.SCENARIOS, or "any" (one per episode)
     simulation_frequency: int = 15  # [Hz] multiple of the 5 Hz policy frequency
-    duration: float = 25.0  # [s] time limit; the episode is truncated after it
+    duration: float = 30.0  # [s] time limit; the episode is truncated after it
     traffic_scale: float = 1.0  # multiplies the scenario's background traffic (0 = none)
     vrus: bool = True  # spawn the scenario's cyclists and pedestrians
     buildings: bool = True  # corner buildings that block line of sight

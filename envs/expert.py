@@ -25,7 +25,7 @@ import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 
 from d2p_rl import spaces as S
-from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser
+from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, box_distance
 from d2p_rl.geometry import world_to_frame
 
 
@@ -47,6 +47,7 @@ class ExpertConfig:
     radius_vru: float = 2.5  # [m]
     stop_margin: float = 2.0  # [m] stop this far before a conflict zone (front bumper)
     moving_speed: float = 0.3  # [m/s] slower objects are not forecast, only followed
+    lateral_margin: float = 0.5  # [m] clearance kept between the own body and another's footprint
     same_direction: float = 0.7  # cosine above which a road user moves along our path (followed, not yielded to)
 
 
@@ -127,12 +128,12 @@ class ExpertPolicy:
 
     def _leaders(self, env, me, sig, pts) -> list[tuple[float, float, float]]:
         """Objects on the own path ahead: (arclength of their centre, speed along path, bumper offset)."""
-        ego = me.ego
+        ego, cfg = me.ego, self.cfg
         out = []
         for o in self._others(env, ego):
-            d = np.linalg.norm(pts - o.position, axis=1)
+            d = box_distance(pts, o)  # (K,) from the path to the object's footprint
             k = int(np.argmin(d))
-            if d[k] > (ego.WIDTH + o.WIDTH) / 2 + 0.6 or k == 0 and sig[0] > 0 and self._behind(ego, o):
+            if d[k] > ego.WIDTH / 2 + cfg.lateral_margin or self._behind(ego, o):
                 continue
             tangent = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
             tangent = tangent / max(np.linalg.norm(tangent), 1e-6)

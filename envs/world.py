@@ -49,6 +49,13 @@ class BackgroundVehicle(IDMVehicle):
     COMFORT_ACC_MAX = 6.0  # [m/s2]
     COMFORT_ACC_MIN = -3.0  # [m/s2]
 
+    def step(self, dt: float) -> None:
+        """highway-env's IDM brakes through zero and reverses into followers when a leader stops close
+        ahead; a car brakes to a standstill instead."""
+        if not self.crashed:
+            self.action["acceleration"] = max(float(self.action["acceleration"]), -max(self.speed, 0.0) / dt)
+        super().step(dt)
+
 
 class EgoVehicle(Vehicle):
     """A connected automated vehicle: highway-env's kinematic bicycle, steered by our waypoint follower."""
@@ -85,14 +92,33 @@ class VulnerableRoadUser(Vehicle):
     def act(self, action: dict | str | None = None) -> None:
         """VRUs follow their path; they take no actions."""
 
+    def _blocked(self, lookahead: float) -> bool:
+        """A vehicle body stands on the path just ahead: the VRU waits rather than walk into it."""
+        ahead, _ = self._pose_at(min(self.s + lookahead, self.path_length))
+        for v in self.road.vehicles:
+            if v is self or isinstance(v, VulnerableRoadUser):
+                continue
+            if np.linalg.norm(v.position - ahead) < v.diagonal / 2 + 0.3 and box_distance(ahead, v) < 0.3:
+                return True
+        return False
+
     def step(self, dt: float) -> None:
         if self.crashed:
             self.speed = 0.0
-        self.s += self.speed * dt
+        if not self._blocked(self.LENGTH / 2 + 0.5):
+            self.s += self.speed * dt
         pos, self.heading = self._pose_at(min(self.s, self.path_length))
         self.position = pos + (self.impact if self.impact is not None else 0.0)
         self.impact = None
         self.on_state_update()
+
+
+def box_distance(point: np.ndarray, obj) -> float:
+    """[m] from ``point`` to the rectangle of a highway-env road object (0 inside)."""
+    c, s = np.cos(obj.heading), np.sin(obj.heading)
+    d = np.asarray(point, dtype=np.float64) - obj.position
+    x, y = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+    return np.hypot(np.maximum(np.abs(x) - obj.LENGTH / 2, 0.0), np.maximum(np.abs(y) - obj.WIDTH / 2, 0.0))
 
 
 class Pedestrian(VulnerableRoadUser):

@@ -1,0 +1,22 @@
+# Fast development benchmark: 4 seeds x 5 scenarios = 20 episodes (held out: seeds >= 10000).
+routes:
+- {scenario: occluded_crossing, seed: 10000}
+- {scenario: occluded_crossing, seed: 10001}
+- {scenario: occluded_crossing, seed: 10002}
+- {scenario: occluded_crossing, seed: 10003}
+- {scenario: unprotected_left, seed: 10000}
+- {scenario: unprotected_left, seed: 10001}
+- {scenario: unprotected_left, seed: 10002}
+- {scenario: unprotected_left, seed: 10003}
+- {scenario: vru_emerging, seed: 10000}
+- {scenario: vru_emerging, seed: 10001}
+- {scenario: vru_emerging, seed: 10002}
+- {scenario: vru_emerging, seed: 10003}
+- {scenario: right_turn_vru, seed: 10000}
+- {scenario: right_turn_vru, seed: 10001}
+- {scenario: right_turn_vru, seed: 10002}
+- {scenario: right_turn_vru, seed: 10003}
+- {scenario: dense_traffic, seed: 10000}
+- {scenario: dense_traffic, seed: 10001}
+- {scenario: dense_traffic, seed: 10002}
+- {scenario: dense_traffic, seed: 10003}

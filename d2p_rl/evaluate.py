@@ -1,0 +1,225 @@
+"""Closed-loop evaluation on a benchmark: ``d2p-rl evaluate`` (DESIGN section 7).
+
+A benchmark is a YAML file (``configs/eval/<name>.yaml`` or a path) of the form::
+
+    routes: [{scenario: NAME, seed: INT}, ...]
+    env: {...}        # optional env overrides
+    channel: {...}    # optional V2X-link overrides
+
+Each entry is one episode; every connected vehicle in it drives (and is scored on) its own route, so a
+benchmark of E entries with N vehicles scores E x N routes per repetition. Metrics follow the CARLA
+leaderboard: DS, RC and IS are means over routes of each. A route whose episode raises is reported as
+failed with its error and the others continue.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing as mp
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from d2p_rl.config import ConfigError, check_choice, check_range, config_root, merge_config, to_dict, to_yaml
+from d2p_rl.envs.config import ChannelConfig, EnvConfig
+from d2p_rl.envs.policies import POLICIES
+from d2p_rl.envs.scenarios import SCENARIOS
+from d2p_rl.envs.scoring import STATUS, aggregate
+
+COUNT_KEYS = ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive", "offroad")
+STATUS_NAMES = {v: k for k, v in STATUS.items()}
+
+
+@dataclass
+class BenchmarkRoute:
+    scenario: str
+    seed: int
+
+
+@dataclass
+class Benchmark:
+    routes: list[BenchmarkRoute] = field(default_factory=list)
+    env: dict[str, Any] = field(default_factory=dict)
+    channel: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class EvalConfig:
+    """``d2p-rl evaluate``: which benchmark, which policy, how many repetitions and processes."""
+
+    benchmark: str = "default"  # a name in configs/eval/ or a path to a YAML benchmark
+    policy: str = "expert"  # a name in d2p_rl.envs.POLICIES
+    episodes: int = 1  # repetitions of every benchmark route (episode e uses seed + e * SEED_STRIDE)
+    workers: int = 1  # processes running routes in parallel
+    env: EnvConfig = field(default_factory=EnvConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+
+    def __post_init__(self) -> None:
+        check_range("episodes", self.episodes, 1)
+        check_range("workers", self.workers, 1)
+        check_choice("policy", self.policy, list(POLICIES))
+
+
+SEED_STRIDE = 100_003  # seed offset between repetitions of a route
+
+
+def load_benchmark(source: str) -> Benchmark:
+    """A benchmark by name (``configs/eval/NAME.yaml``) or path, validated."""
+    path = Path(source)
+    if not (path.suffix in (".yaml", ".yml") or path.is_file()):
+        path = config_root() / "eval" / f"{source}.yaml"
+        if not path.is_file():
+            names = sorted(p.stem for p in (config_root() / "eval").glob("*.yaml"))
+            raise ConfigError(f"unknown benchmark '{source}'; available: {', '.join(names)} (or a YAML path)")
+    elif not path.is_file():
+        raise ConfigError(f"benchmark file not found: {path}")
+    bench = merge_config(Benchmark, OmegaConf.load(path), origin=str(path))
+    if not bench.routes:
+        raise ConfigError(f"{path}: 'routes' is empty")
+    for i, r in enumerate(bench.routes):
+        if r.scenario not in SCENARIOS:
+            raise ConfigError(f"{path}: routes[{i}].scenario='{r.scenario}' is not one of {', '.join(SCENARIOS)}")
+    return bench
+
+
+def resolve_env(cfg: EvalConfig, bench: Benchmark) -> tuple[dict, dict]:
+    """Env and channel settings: the config's, then the benchmark's overrides (validated)."""
+    env = {**to_dict(cfg.env), **bench.env}
+    channel = {**to_dict(cfg.channel), **bench.channel}
+    merge_config(EnvConfig, env, origin="benchmark env")
+    merge_config(ChannelConfig, channel, origin="benchmark channel")
+    return env, channel
+
+
+PolicyFactory = Callable[[], Any]
+
+
+def run_route(job: dict) -> list[dict]:
+    """One benchmark episode; returns one row per vehicle route (or one failed row)."""
+    from d2p_rl.envs import parallel_env
+
+    base = {"scenario": job["scenario"], "seed": job["seed"], "episode": job["episode"]}
+    try:
+        env = parallel_env(channel=job["channel"], **{**job["env"], "scenario": job["scenario"]})
+        policy = job["policy_factory"]()
+        obs, _ = env.reset(seed=job["seed"])
+        policy.reset(env)
+        comm = []
+        while env.agents:
+            obs, _, _, _, infos = env.step(policy.act(env, obs))
+            if "rsu_0" in infos:
+                comm.append(infos["rsu_0"]["comm_rate"])
+        rows = []
+        for a, v in env.vehicles.items():
+            sc = v.score
+            rows.append({**base, "vehicle": a, "ds": sc.ds, "rc": sc.rc, "is": sc.infraction_score,
+                         "status": sc.status, "distance_m": sc.distance_driven,
+                         **{f"collisions_{k}": sc.count(f"collision_{k}") for k in ("vehicle", "vru", "static")},
+                         "offroad": sc.count("offroad"),
+                         "collisions_passive": sc.passive_collisions,
+                         "comm_rate": float(np.mean(comm)) if comm else 0.0, "error": ""})
+        return rows
+    except Exception as err:  # a failing route is reported, the benchmark goes on
+        return [{**base, "vehicle": "", "ds": math.nan, "rc": math.nan, "is": math.nan, "status": "failed",
+                 "distance_m": 0.0, **dict.fromkeys(COUNT_KEYS, 0), "comm_rate": 0.0,
+                 "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Leaderboard aggregation overall and per scenario, plus infractions per km."""
+    ok = [r for r in rows if r["status"] != "failed"]
+
+    def block(rs: list[dict]) -> dict:
+        agg = aggregate(rs)
+        km = sum(r["distance_m"] for r in rs) / 1000.0
+        counts = {k: int(sum(r[k] for r in rs)) for k in COUNT_KEYS}
+        infractions = counts["collisions_vehicle"] + counts["collisions_vru"] + counts["collisions_static"] + \
+            counts["offroad"]
+        return {**agg, "n_routes": len(rs), **counts, "km": km,
+                "infractions_per_km": infractions / km if km > 0 else 0.0,
+                "completion_rate": float(np.mean([r["status"] == "arrived" for r in rs])) if rs else 0.0,
+                "comm_rate": float(np.mean([r["comm_rate"] for r in rs])) if rs else 0.0}
+
+    summary = block(ok)
+    summary["n_failed"] = len(rows) - len(ok)
+    summary["per_scenario"] = {s: block([r for r in ok if r["scenario"] == s])
+                               for s in sorted({r["scenario"] for r in ok})}
+    protagonists = [r for r in ok if r["vehicle"] == "vehicle_0"]
+    summary["vehicle_0"] = block(protagonists)
+    return summary
+
+
+def print_table(summary: dict) -> None:
+    head = f"{'scenario':<20}{'routes':>7}{'DS':>8}{'RC':>8}{'IS':>7}{'compl.':>8}{'coll.':>7}{'passive':>8}{'inf/km':>8}"
+    print(head)
+    print("-" * len(head))
+
+    def row(name: str, b: dict) -> None:
+        coll = b["collisions_vehicle"] + b["collisions_vru"] + b["collisions_static"]
+        print(f"{name:<20}{b['n_routes']:>7}{b['ds']:>8.2f}{b['rc']:>8.2f}{b['is']:>7.3f}"
+              f"{b['completion_rate']:>8.2f}{coll:>7}{b['collisions_passive']:>8}{b['infractions_per_km']:>8.2f}")
+
+    for name, b in summary["per_scenario"].items():
+        row(name, b)
+    print("-" * len(head))
+    row("all", summary)
+    row("vehicle_0 only", summary["vehicle_0"])
+    if summary["n_failed"]:
+        print(f"{summary['n_failed']} route(s) failed: see routes.csv")
+
+
+def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | None = None,
+                    label: str | None = None) -> dict:
+    """Run the benchmark with any policy factory; write ``summary.json`` and ``routes.csv`` to ``out``."""
+    bench = load_benchmark(cfg.benchmark)
+    env, channel = resolve_env(cfg, bench)
+    jobs = [{"scenario": r.scenario, "seed": r.seed + e * SEED_STRIDE, "episode": e, "env": env,
+             "channel": channel, "policy_factory": policy_factory}
+            for e in range(cfg.episodes) for r in bench.routes]
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    with tqdm(total=len(jobs), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
+        if cfg.workers > 1:
+            with mp.get_context("spawn").Pool(cfg.workers) as pool:
+                for r in pool.imap(run_route, jobs):
+                    rows += r
+                    bar.update()
+        else:
+            for job in jobs:
+                rows += run_route(job)
+                bar.update()
+    summary = summarise(rows)
+    summary.update({"benchmark": cfg.benchmark, "policy": label or cfg.policy, "episodes": cfg.episodes,
+                    "n_vehicles": env["n_vehicles"], "wall_s": time.perf_counter() - t0,
+                    "channel": channel})
+    print_table(summary)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        with open(out / "routes.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        (out / "config.yaml").write_text(to_yaml(cfg))
+        print(f"wrote {out / 'summary.json'} and {out / 'routes.csv'}")
+    return summary
+
+
+def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None,
+             benchmark: str | None = None, episodes: int | None = None, workers: int | None = None) -> dict:
+    """``d2p-rl evaluate``: flags override the config's fields of the same name."""
+    updates = {k: v for k, v in {"policy": policy, "benchmark": benchmark, "episodes": episodes,
+                                 "workers": workers}.items() if v is not None}
+    if updates:
+        cfg = merge_config(EvalConfig, {**asdict(cfg), **updates}, origin="evaluate flags")
+    return evaluate_policy(cfg, POLICIES[cfg.policy], out)

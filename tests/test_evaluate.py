@@ -1,0 +1,67 @@
+"""Closed-loop evaluation: files and keys, failure isolation, expert beats the scripted baselines."""
+
+import csv
+import json
+
+import pytest
+
+from d2p_rl.cli import main
+from d2p_rl.config import ConfigError, merge_config
+from d2p_rl.evaluate import EvalConfig, evaluate, evaluate_policy, load_benchmark
+
+
+def test_evaluate_two_routes_writes_promised_files(tmp_path):
+    assert main(["evaluate", "--config", "smoke", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("ds", "rc", "is", "n_routes", "n_failed", "per_scenario", "infractions_per_km", "completion_rate",
+                "collisions_vehicle", "collisions_vru", "comm_rate"):
+        assert key in summary, key
+    assert summary["n_failed"] == 0 and summary["n_routes"] == 4  # 2 episodes x 2 vehicles
+    assert set(summary["per_scenario"]) == {"occluded_crossing", "vru_emerging"}
+    for block in summary["per_scenario"].values():
+        assert {"ds", "rc", "is"} <= set(block)
+    rows = list(csv.DictReader(open(tmp_path / "routes.csv")))
+    assert len(rows) == 4
+    assert summary["ds"] == pytest.approx(sum(float(r["ds"]) for r in rows) / 4)
+
+
+def test_failing_route_is_reported_and_others_continue(tmp_path):
+    bench = tmp_path / "bench.yaml"
+    bench.write_text("routes: [{scenario: occluded_crossing, seed: 1}, {scenario: vru_emerging, seed: 2}]\n"
+                     "env: {n_vehicles: 1, duration: 3.0}\n")
+
+    class Exploding:
+        def reset(self, env):
+            self.scenario = env.scenario.name
+
+        def act(self, env, obs):
+            if self.scenario == "vru_emerging":
+                raise RuntimeError("boom")
+            return {a: [[0.0, 0.0]] * 10 for a in env.agents if a in env.vehicles}
+
+    cfg = merge_config(EvalConfig, {"benchmark": str(bench), "workers": 1})
+    summary = evaluate_policy(cfg, Exploding, tmp_path / "out")
+    assert summary["n_failed"] == 1 and summary["n_routes"] == 1
+    rows = list(csv.DictReader(open(tmp_path / "out" / "routes.csv")))
+    assert any("boom" in r["error"] for r in rows)
+
+
+def test_bad_benchmark_names_the_field(tmp_path):
+    bad = tmp_path / "b.yaml"
+    bad.write_text("routes: [{scenario: nowhere, seed: 1}]\n")
+    with pytest.raises(ConfigError, match=r"routes\[0\].scenario='nowhere'"):
+        load_benchmark(str(bad))
+    with pytest.raises(ConfigError, match="unknown benchmark 'nosuch'.*default"):
+        load_benchmark("nosuch")
+    with pytest.raises(ConfigError, match="policy='teleport'"):
+        merge_config(EvalConfig, {"policy": "teleport"})
+
+
+def test_expert_beats_route_and_idle_and_is_deterministic(tmp_path):
+    bench = tmp_path / "bench.yaml"
+    bench.write_text("routes: [{scenario: occluded_crossing, seed: 3}, {scenario: unprotected_left, seed: 4},"
+                     " {scenario: vru_emerging, seed: 5}]\nenv: {n_vehicles: 2}\n")
+    cfg = merge_config(EvalConfig, {"benchmark": str(bench), "workers": 1})
+    ds = {p: evaluate(cfg, policy=p)["ds"] for p in ("expert", "route", "idle")}
+    assert ds["expert"] > ds["route"] and ds["expert"] > ds["idle"]
+    assert evaluate(cfg, policy="expert")["ds"] == ds["expert"]

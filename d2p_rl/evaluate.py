@@ -159,7 +159,8 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def print_table(summary: dict) -> None:
-    head = f"{'scenario':<20}{'routes':>7}{'DS':>8}{'RC':>8}{'IS':>7}{'compl.':>8}{'coll.':>7}{'passive':>8}{'inf/km':>8}"
+    head = (f"{'scenario':<20}{'routes':>7}{'DS':>8}{'RC':>8}{'IS':>7}{'compl.':>8}{'coll.':>7}{'passive':>8}"
+            f"{'inf/km':>8}")
     print(head)
     print("-" * len(head))
 

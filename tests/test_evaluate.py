@@ -20,7 +20,7 @@ def test_evaluate_two_routes_writes_promised_files(tmp_path):
     assert set(summary["per_scenario"]) == {"occluded_crossing", "vru_emerging"}
     for block in summary["per_scenario"].values():
         assert {"ds", "rc", "is"} <= set(block)
-    rows = list(csv.DictReader(open(tmp_path / "routes.csv")))
+    rows = list(csv.DictReader((tmp_path / "routes.csv").read_text().splitlines()))
     assert len(rows) == 4
     assert summary["ds"] == pytest.approx(sum(float(r["ds"]) for r in rows) / 4)
 
@@ -42,7 +42,7 @@ def test_failing_route_is_reported_and_others_continue(tmp_path):
     cfg = merge_config(EvalConfig, {"benchmark": str(bench), "workers": 1})
     summary = evaluate_policy(cfg, Exploding, tmp_path / "out")
     assert summary["n_failed"] == 1 and summary["n_routes"] == 1
-    rows = list(csv.DictReader(open(tmp_path / "out" / "routes.csv")))
+    rows = list(csv.DictReader((tmp_path / "out" / "routes.csv").read_text().splitlines()))
     assert any("boom" in r["error"] for r in rows)
 
 

@@ -1,0 +1,113 @@
+"""Imitation losses and router statistics (the seed paper's Training Strategy section).
+
+L = L_waypoint + lambda_router(t) * L_router + lambda_moe * L_balance, where
+
+- ``L_waypoint`` is the (optionally per-step weighted) L1 between predicted and expert waypoints;
+- ``L_router`` is trajectory-guided supervision: the K-means maneuver cluster of the sample's future
+  path (fitted on curvature features of the training split) is the label of every token's router
+  (hard: cross-entropy; soft: cross-entropy against a softmax over distances to the centres);
+- ``L_balance`` is the Switch Transformer load-balance loss ``E * sum_i f_i * P_i`` with ``f_i`` the
+  fraction of top-k assignments that go to expert ``i`` and ``P_i`` its mean gate probability: 1 for
+  uniform routing, ``E / k`` when every token goes to the same ``k`` experts with equal gates;
+- ``lambda_router(t) = lambda_0 * max(0, 1 - t / T_anneal)`` (curriculum annealing, lambda_0 = 0.03).
+
+Router logits come from the planner (``PlannerOutput.router_logits``), so all of this lives outside
+the MoE layer.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def lambda_router(step: int, lambda_0: float, t_anneal: int) -> float:
+    """``lambda_0 * max(0, 1 - step / t_anneal)``; ``t_anneal = 0`` switches supervision off."""
+    if t_anneal <= 0:
+        return 0.0
+    return lambda_0 * max(0.0, 1.0 - step / t_anneal)
+
+
+def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
+                step_weights: Sequence[float] | None = None) -> torch.Tensor:
+    """Mean L1 over (x, y) of valid waypoints; ``pred``/``target`` (B, T_f, 2), ``mask`` (B, T_f)."""
+    B, T, _ = pred.shape
+    err = (pred - target).abs().sum(-1)  # (B, T)
+    w = pred.new_ones(T) if step_weights is None else pred.new_tensor(list(step_weights))
+    if w.numel() != T:
+        raise ValueError(f"loss.step_weights has {w.numel()} entries; the plan has {T} waypoints")
+    m = pred.new_ones(B, T) if mask is None else mask.to(pred.dtype)
+    weight = m * w  # (B, T)
+    return (err * weight).sum() / weight.sum().clamp_min(1e-6) / 2.0
+
+
+def balance_loss(logits: torch.Tensor, top_k: int) -> torch.Tensor:
+    """Switch-style load balance over the tokens of ``logits`` (..., E)."""
+    E = logits.shape[-1]
+    flat = logits.reshape(-1, E)  # (N, E)
+    probs = flat.softmax(-1)
+    chosen = flat.topk(top_k, dim=-1).indices  # (N, k)
+    f = F.one_hot(chosen, E).sum(1).float().mean(0) / top_k  # (E,) fraction of assignments
+    P = probs.mean(0)  # (E,)
+    return E * (f * P).sum()
+
+
+def router_supervision(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of every token's router (B, k, E) against per-sample labels: (B,) cluster indices
+    (hard) or (B, E) distributions (soft)."""
+    B, k, E = logits.shape
+    logp = logits.log_softmax(-1)  # (B, k, E)
+    target = F.one_hot(labels.long(), E).to(logp.dtype) if labels.dim() == 1 else labels.to(logp.dtype)
+    return -(target[:, None, :] * logp).sum(-1).mean()
+
+
+def cluster_labels(features: torch.Tensor, centres: torch.Tensor, scale: torch.Tensor, soft: bool,
+                   temperature: float = 1.0) -> torch.Tensor:
+    """Maneuver labels from curvature features (B, F) and K-means centres (K, F) in standardised units."""
+    z = features / scale  # (B, F)
+    d2 = ((z[:, None, :] - centres[None]) ** 2).sum(-1)  # (B, K)
+    return (-d2 / temperature).softmax(-1) if soft else d2.argmin(-1)
+
+
+def fit_maneuver_clusters(features: np.ndarray, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """K-means (scikit-learn) on standardised curvature features; returns (centres (K, F), scale (F,))."""
+    from sklearn.cluster import KMeans
+
+    if len(features) < k:
+        raise ValueError(f"loss.n_clusters={k} needs at least {k} training samples, got {len(features)}")
+    scale = features.std(axis=0) + 1e-6
+    km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(features / scale)
+    return km.cluster_centers_.astype(np.float32), scale.astype(np.float32)
+
+
+def router_stats(expert_indices: Mapping[str, torch.Tensor], router_logits: Mapping[str, torch.Tensor],
+                 n_experts: int) -> dict[str, float]:
+    """Per tokenizer: load of each expert (fraction of top-k assignments), router entropy (nats, of the
+    mean gate distribution and per token) and coefficient of variation of the load."""
+    out: dict[str, float] = {}
+    for name, idx in expert_indices.items():
+        load = torch.bincount(idx.reshape(-1), minlength=n_experts).float()
+        load = load / load.sum().clamp_min(1)
+        probs = router_logits[name].reshape(-1, n_experts).softmax(-1)
+        mean_p = probs.mean(0)
+        for i in range(n_experts):
+            out[f"moe/{name}/load_{i}"] = float(load[i])
+        out[f"moe/{name}/entropy"] = float(-(mean_p * mean_p.clamp_min(1e-12).log()).sum())
+        out[f"moe/{name}/token_entropy"] = float(-(probs * probs.clamp_min(1e-12).log()).sum(-1).mean())
+        out[f"moe/{name}/cv"] = float(load.std(unbiased=False) / load.mean().clamp_min(1e-12))
+        out[f"moe/{name}/max_entropy"] = math.log(n_experts)
+    return out
+
+
+def ade_fde(pred: torch.Tensor, target: torch.Tensor,
+            mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample ADE (mean L2 over valid waypoints) and FDE (L2 at the last waypoint) [m]."""
+    d = (pred - target).norm(dim=-1)  # (B, T)
+    if mask is None:
+        return d.mean(-1), d[:, -1]
+    m = mask.to(d.dtype)
+    return (d * m).sum(-1) / m.sum(-1).clamp_min(1), d[:, -1]

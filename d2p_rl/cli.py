@@ -42,9 +42,18 @@ class Command:
 COMMANDS: dict[str, Command] = {
     "render": Command("write a GIF/MP4 of an episode (top-down view, optional rasters)",
                       "d2p_rl.envs.render:RenderConfig", "d2p_rl.envs.render:render_episode", "render"),
+    "collect": Command("roll out the expert and write an imitation dataset (memory-mapped TensorDict)",
+                       "d2p_rl.imitation.collect:CollectConfig", "d2p_rl.imitation.collect:collect", "collect",
+                       flags={"--resume": {"action": "store_true",
+                                           "help": "continue an interrupted collection in --out"}}),
+    "imitate": Command("train the planner by L1 imitation (collects its dataset first unless --data)",
+                       "d2p_rl.imitation.train:ImitateConfig", "d2p_rl.imitation.train:imitate", "imitate",
+                       flags={"--data": {"default": None, "help": "an existing dataset folder"},
+                              "--resume": {"default": None, "help": "a run folder to continue from its last.pt"}}),
     "evaluate": Command("closed-loop benchmark of a policy: DS/RC/IS per scenario, summary.json, routes.csv",
                         "d2p_rl.evaluate:EvalConfig", "d2p_rl.evaluate:evaluate", "evaluate", flags={
                             "--policy": {"default": None, "help": "a scripted policy: expert, route, idle"},
+                            "--checkpoint": {"default": None, "help": "a planner checkpoint (.pt) to drive with"},
                             "--benchmark": {"default": None, "help": "benchmark name in configs/eval/ or a path"},
                             "--episodes": {"default": None, "type": int, "help": "repetitions of every route"},
                             "--workers": {"default": None, "type": int, "help": "parallel processes"},

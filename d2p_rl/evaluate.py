@@ -134,6 +134,13 @@ def run_route(job: dict) -> list[dict]:
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
 
 
+def _worker_init() -> None:
+    """One intra-op thread per worker process: the workers already use the cores."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def summarise(rows: list[dict]) -> dict:
     """Leaderboard aggregation overall and per scenario, plus infractions per km."""
     ok = [r for r in rows if r["status"] != "failed"]
@@ -190,7 +197,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     t0 = time.perf_counter()
     with tqdm(total=len(jobs), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
         if cfg.workers > 1:
-            with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            with mp.get_context("spawn").Pool(cfg.workers, initializer=_worker_init) as pool:
                 for r in pool.imap(run_route, jobs):
                     rows += r
                     bar.update()
@@ -216,11 +223,16 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     return summary
 
 
-def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None,
+def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None, checkpoint: str | None = None,
              benchmark: str | None = None, episodes: int | None = None, workers: int | None = None) -> dict:
-    """``d2p-rl evaluate``: flags override the config's fields of the same name."""
+    """``d2p-rl evaluate``: flags override the config's fields of the same name; ``checkpoint`` drives the
+    vehicles with a trained planner instead of a scripted policy."""
     updates = {k: v for k, v in {"policy": policy, "benchmark": benchmark, "episodes": episodes,
                                  "workers": workers}.items() if v is not None}
     if updates:
         cfg = merge_config(EvalConfig, {**asdict(cfg), **updates}, origin="evaluate flags")
+    if checkpoint is not None:
+        from d2p_rl.imitation.policy import CheckpointPolicyFactory
+
+        return evaluate_policy(cfg, CheckpointPolicyFactory(checkpoint), out, label=f"checkpoint {checkpoint}")
     return evaluate_policy(cfg, POLICIES[cfg.policy], out)

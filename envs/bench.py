@@ -51,6 +51,7 @@ def _stock_env(cfg: BenchEnvConfig) -> gym.Env:
         "policy_frequency": 5,
         "simulation_frequency": cfg.env.simulation_frequency,
         "initial_vehicle_count": cfg.stock_initial_vehicles,
+        "duration": cfg.env.duration,
         "spawn_probability": cfg.stock_spawn_probability,
     })
 
@@ -63,7 +64,8 @@ def bench_stock(cfg: BenchEnvConfig) -> dict:
     for i in tqdm(range(cfg.warmup + cfg.steps), desc="stock", unit="step", leave=False):
         if i == cfg.warmup:
             t0 = time.perf_counter()
-        action = tuple(rng.uniform(-0.2, 0.2, size=2) for _ in range(cfg.env.n_vehicles))
+        # keep speed and heading: the controlled cars drive on rather than crash at once and reset
+        action = tuple(np.zeros(2) for _ in range(cfg.env.n_vehicles))
         _, _, terminated, truncated, _ = env.step(action)
         users.append(len(env.unwrapped.road.vehicles))
         if terminated or truncated:

@@ -84,12 +84,13 @@ def fit_maneuver_clusters(features: np.ndarray, k: int, seed: int) -> tuple[np.n
     return km.cluster_centers_.astype(np.float32), scale.astype(np.float32)
 
 
-def router_stats(expert_indices: Mapping[str, torch.Tensor], router_logits: Mapping[str, torch.Tensor],
-                 n_experts: int) -> dict[str, float]:
+def router_stats(expert_indices: Mapping[str, torch.Tensor],
+                 router_logits: Mapping[str, torch.Tensor]) -> dict[str, float]:
     """Per tokenizer: load of each expert (fraction of top-k assignments), router entropy (nats, of the
     mean gate distribution and per token) and coefficient of variation of the load."""
     out: dict[str, float] = {}
     for name, idx in expert_indices.items():
+        n_experts = router_logits[name].shape[-1]
         load = torch.bincount(idx.reshape(-1), minlength=n_experts).float()
         load = load / load.sum().clamp_min(1)
         probs = router_logits[name].reshape(-1, n_experts).softmax(-1)

@@ -81,7 +81,7 @@ def test_kmeans_clusters_separate_maneuvers():
 def test_router_stats_load_and_entropy():
     idx = {"ego": torch.tensor([[[0, 1, 2]], [[3, 4, 5]]])}
     logits = {"ego": torch.zeros(2, 1, 6)}
-    s = router_stats(idx, logits, 6)
+    s = router_stats(idx, logits)
     assert all(s[f"moe/ego/load_{i}"] == pytest.approx(1 / 6) for i in range(6))
     assert s["moe/ego/entropy"] == pytest.approx(math.log(6))
     assert s["moe/ego/cv"] == pytest.approx(0.0, abs=1e-6)

@@ -1,0 +1,582 @@
+"""``d2p-rl imitate``: L1 imitation of the expert with trajectory-guided MoE routing (seed paper, Training
+Strategy; DESIGN section 5).
+
+One linear loop: data -> model -> K-means maneuver labels -> optimiser -> epochs (train, validate,
+checkpoint) -> optional stage 2 (end to end with a smaller learning rate, BEV encoders frozen) ->
+expert-specialisation report -> closed-loop evaluation of ``best.pt``.
+
+Determinism and resumption: the sample order of epoch ``e`` is a permutation seeded by ``(seed, e)``
+and every global batch is split across DDP ranks the same way, so a run resumed from ``last.pt`` (which
+holds weights, optimiser, scheduler, step and RNG state) continues exactly where it stopped.
+
+Several processes: ``torchrun --nproc-per-node N -m d2p_rl imitate ...`` trains with
+DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank takes ``batch_size / N`` samples of every
+global batch.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from d2p_rl import spaces as S
+from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
+from d2p_rl.config import check_choice, check_range, load_config, to_dict, to_yaml
+from d2p_rl.imitation.dataset import ExpertDataset, collate, split_by_route
+from d2p_rl.imitation.losses import (
+    ade_fde,
+    balance_loss,
+    cluster_labels,
+    fit_maneuver_clusters,
+    lambda_router,
+    router_stats,
+    router_supervision,
+    waypoint_l1,
+)
+from d2p_rl.model import build_planner
+from d2p_rl.model.config import PlannerConfig, load_planner_config
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-3  # peak learning rate (AdamW)
+    weight_decay: float = 0.01
+    beta1: float = 0.9
+    beta2: float = 0.95
+    warmup_steps: int = 50  # linear warm-up, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0  # max global gradient norm (0 = off)
+
+    def __post_init__(self) -> None:
+        check_range("optim.lr", self.lr, 0.0)
+        check_range("optim.warmup_steps", self.warmup_steps, 0)
+        check_range("optim.min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
+        check_range("optim.grad_clip", self.grad_clip, 0.0)
+
+
+@dataclass
+class LossConfig:
+    step_weights: list[float] | None = None  # per-waypoint L1 weights (T_f values) or None = uniform
+    lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
+    router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
+    lambda_moe: float = 0.01  # weight of the Switch load-balance loss
+    router_label: str = "soft"  # "soft" (softmax over centre distances) or "hard" (nearest cluster)
+    label_temperature: float = 1.0  # of the soft labels, in standardised feature units
+    n_clusters: int = 6  # K of the K-means maneuver clusters (the paper's 6)
+
+    def __post_init__(self) -> None:
+        check_choice("loss.router_label", self.router_label, ["soft", "hard"])
+        check_range("loss.n_clusters", self.n_clusters, 1)
+        check_range("loss.lambda_router", self.lambda_router, 0.0)
+        check_range("loss.lambda_moe", self.lambda_moe, 0.0)
+
+
+@dataclass
+class StageTwoConfig:
+    epochs: int = 0  # end-to-end fine-tuning epochs after the main stage (0 = off)
+    lr_scale: float = 0.1  # stage-2 peak LR = optim.lr * lr_scale
+    freeze_encoders: bool = True  # keep the BEV encoders fixed in stage 2
+
+    def __post_init__(self) -> None:
+        check_range("stage2.epochs", self.epochs, 0)
+        check_range("stage2.lr_scale", self.lr_scale, 0.0)
+
+
+@dataclass
+class ImitateConfig:
+    """``d2p-rl imitate``: what to train on, the model, optimisation and the closing evaluation."""
+
+    model: list[str] = field(default_factory=lambda: ["default"])  # configs/model names or paths, merged in order
+    model_overrides: list[str] = field(default_factory=list)  # key=value on the PlannerConfig
+    data: str = "default"  # configs/collect config used to collect the dataset when --data is not given
+    data_overrides: list[str] = field(default_factory=list)
+    epochs: int = 8
+    max_steps: int = 0  # stop after this many optimiser steps in total (0 = run all epochs)
+    batch_size: int = 64  # global batch (split across DDP ranks)
+    val_fraction: float = 0.15  # of the routes
+    val_batches: int = 0  # limit validation to this many batches (0 = the whole split)
+    min_future: int = 1  # samples need at least this many valid future waypoints
+    seed: int = 0
+    num_workers: int = 0  # DataLoader worker processes
+    device: str = "auto"  # "auto", "cpu" or "cuda"
+    threads: int = 0  # torch intra-op threads (0 = torch's default)
+    log_every: int = 10  # [steps] metrics rows
+    checkpoint_every: int = 200  # [steps] last.pt between epochs as well
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    stage2: StageTwoConfig = field(default_factory=StageTwoConfig)
+    eval_config: str = "default"  # configs/evaluate config for the closing closed-loop evaluation
+    eval_benchmark: str = "default"  # its benchmark ("" skips the evaluation)
+    eval_workers: int = 2
+
+    def __post_init__(self) -> None:
+        check_range("epochs", self.epochs, 1)
+        check_range("max_steps", self.max_steps, 0)
+        check_range("batch_size", self.batch_size, 1)
+        check_range("val_fraction", self.val_fraction, 0.0, 0.9)
+        check_choice("device", self.device, ["auto", "cpu", "cuda"])
+        check_range("log_every", self.log_every, 1)
+        check_range("checkpoint_every", self.checkpoint_every, 1)
+
+
+# --------------------------------------------------------------------------------------------------------
+# builders
+
+
+def planner_config(cfg: ImitateConfig) -> PlannerConfig:
+    return load_planner_config(*cfg.model, overrides=cfg.model_overrides)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' but CUDA is not available; use device=auto or device=cpu")
+    return torch.device(name)
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Dist:
+    """Join the torchrun process group when launched by torchrun (WORLD_SIZE > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size())
+
+
+def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
+    """The global batches of an epoch: a permutation seeded by (seed, epoch), last partial batch dropped
+    when there is more than one batch."""
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    n_full = n // batch_size
+    batches = [perm[i * batch_size:(i + 1) * batch_size] for i in range(n_full)]
+    return batches or [perm]
+
+
+def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """Linear warm-up then cosine decay to ``min_ratio``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def make_optimizer(params: list[nn.Parameter], cfg: OptimConfig, lr: float, total_steps: int):
+    decay = [p for p in params if p.requires_grad and p.dim() >= 2]
+    no_decay = [p for p in params if p.requires_grad and p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(cfg.beta1, cfg.beta2))
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_lambda(s, cfg.warmup_steps, total_steps, cfg.min_lr_ratio))
+    return opt, sched
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+class MetricsLog:
+    """``metrics.csv`` (columns grow as new keys appear) and TensorBoard scalars."""
+
+    def __init__(self, out: Path, enabled: bool) -> None:
+        self.path = out / "metrics.csv"
+        self.enabled = enabled
+        self.rows: list[dict[str, Any]] = []
+        self.columns: list[str] = []
+        self.writer = None
+        if enabled:
+            if self.path.is_file():
+                with open(self.path, newline="") as f:
+                    self.rows = list(csv.DictReader(f))
+                self.columns = list(self.rows[0]) if self.rows else []
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(out / "tb"))
+
+    def truncate(self, step: int) -> None:
+        """Drop rows logged after ``step`` (a resumed run re-logs them)."""
+        self.rows = [r for r in self.rows if int(float(r["step"])) <= step]
+
+    def log(self, step: int, metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        row = {"step": step, **metrics}
+        self.rows.append(row)
+        new = [k for k in row if k not in self.columns]
+        self.columns += new
+        with open(self.path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.columns)
+            w.writeheader()
+            w.writerows(self.rows)
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+# --------------------------------------------------------------------------------------------------------
+# one step, validation
+
+
+class Objective(nn.Module):
+    """The planner plus the imitation losses, so that DDP wraps one module and one forward."""
+
+    def __init__(self, planner: nn.Module, cfg: LossConfig, centres: torch.Tensor, scale: torch.Tensor,
+                 top_k: dict[str, int]) -> None:
+        super().__init__()
+        self.planner, self.cfg, self.top_k = planner, cfg, top_k
+        self.register_buffer("centres", centres)
+        self.register_buffer("scale", scale)
+
+    def forward(self, batch: dict[str, torch.Tensor], lam_router: float) -> tuple[torch.Tensor, dict, Any]:
+        cfg = self.cfg
+        out = self.planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+        l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights)
+        zero = l1.new_zeros(())
+        labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
+                                cfg.label_temperature)
+        router = sum((router_supervision(lg, labels) for lg in out.router_logits.values()), zero)
+        balance = sum((balance_loss(lg, self.top_k[name]) for name, lg in out.router_logits.items()), zero)
+        n_tok = max(1, len(out.router_logits))
+        loss = l1 + lam_router * router / n_tok + cfg.lambda_moe * balance / n_tok
+        parts = {"train/l1": l1.detach(), "train/router": (router / n_tok).detach(),
+                 "train/balance": (balance / n_tok).detach()}
+        return loss, parts, out
+
+
+@torch.no_grad()
+def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], batch_size: int,
+             device: torch.device, max_batches: int = 0, n_experts: int = 6,
+             centres: torch.Tensor | None = None, scale: torch.Tensor | None = None) -> dict[str, Any]:
+    """ADE / FDE [m] overall and per scenario, router statistics and the maneuver x expert counts."""
+    planner.eval()
+    ade_all, fde_all, scen_all = [], [], []
+    idx_by_tok: dict[str, list[torch.Tensor]] = {}
+    logit_by_tok: dict[str, list[torch.Tensor]] = {}
+    labels_all = []
+    batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
+    if max_batches:
+        batches = batches[:max_batches]
+    for b in batches:
+        batch = to_device(collate([dataset[i] for i in b]), device)
+        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+        ade, fde = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
+        full = batch["waypoints_valid"].all(-1)
+        ade_all.append(ade.cpu())
+        fde_all.append(torch.where(full, fde, torch.full_like(fde, float("nan"))).cpu())
+        scen_all.append(batch["scenario"].cpu())
+        for name, ix in out.expert_indices.items():
+            idx_by_tok.setdefault(name, []).append(ix.cpu())
+            logit_by_tok.setdefault(name, []).append(out.router_logits[name].cpu())
+        if centres is not None:
+            labels_all.append(cluster_labels(batch["curvature"], centres, scale, soft=False).cpu())
+    planner.train()
+    ade, fde, scen = torch.cat(ade_all), torch.cat(fde_all), torch.cat(scen_all)
+    names = dataset.scenario_names
+    result: dict[str, Any] = {"val/ade": float(ade.mean()), "val/fde": float(torch.nanmean(fde)),
+                              "val/samples": len(ade)}
+    for s in torch.unique(scen).tolist():
+        m = scen == s
+        result[f"val/ade/{names[s]}"] = float(ade[m].mean())
+        result[f"val/fde/{names[s]}"] = float(torch.nanmean(fde[m]))
+    idx = {k: torch.cat(v) for k, v in idx_by_tok.items()}
+    logits = {k: torch.cat(v) for k, v in logit_by_tok.items()}
+    result.update({k.replace("moe/", "val_moe/"): v for k, v in router_stats(idx, logits).items()})
+    if labels_all and idx:
+        labels = torch.cat(labels_all)
+        result["activation"] = {
+            name: [[int((ix[labels == c] == e).sum()) for e in range(n_experts)]
+                   for c in range(len(centres))] for name, ix in idx.items()}
+    return result
+
+
+# --------------------------------------------------------------------------------------------------------
+# the run
+
+
+def _default_out() -> Path:
+    return Path("runs/imitate") / datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def _ensure_data(cfg: ImitateConfig, out: Path, data: Path | None, main: bool) -> Path:
+    if data is not None:
+        return Path(data)
+    root = out / "data"
+    if main:
+        from d2p_rl.imitation.collect import CollectConfig, collect
+
+        collect(load_config(CollectConfig, "collect", cfg.data, cfg.data_overrides), out=root,
+                resume=(root / "manifest.json").is_file())
+    if dist.is_initialized():
+        dist.barrier()
+    return root
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
+
+
+def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig, opt, sched, step: int,
+                     epoch: int, stage: int, best_ade: float, centres: torch.Tensor, scale: torch.Tensor,
+                     scenario_names: list[str]) -> dict:
+    return {"model": planner.state_dict(), "model_config": to_dict(mcfg), "config": to_dict(cfg),
+            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
+            "stage": stage, "best_ade": best_ade, "kmeans_centres": centres.cpu(), "kmeans_scale": scale.cpu(),
+            "scenario_names": scenario_names, "rng": _rng_state()}
+
+
+def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None = None,
+            resume: Path | str | None = None) -> dict:
+    """Train a planner by imitation; see the module docstring. Returns the run summary."""
+    if resume is not None:
+        out = Path(resume)
+        if not (out / "last.pt").is_file():
+            raise CheckpointError(f"--resume {out}: no last.pt there")
+    out = Path(out) if out is not None else _default_out()
+    device = _device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    ddp = init_distributed(device)
+    if ddp.world > 1 and cfg.batch_size % ddp.world:
+        raise ValueError(f"batch_size={cfg.batch_size} must be divisible by the {ddp.world} DDP processes")
+    if ddp.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.yaml").write_text(to_yaml(cfg))
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+
+    # data -------------------------------------------------------------------------------------------
+    root = _ensure_data(cfg, out, Path(data) if data is not None else None, ddp.main)
+    dataset = ExpertDataset(root, min_future=cfg.min_future)
+    if len(dataset) == 0:
+        raise ValueError(f"dataset {root} has no usable samples")
+    train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
+    train_idx = np.asarray(train_idx)
+
+    # model, clusters, optimiser ----------------------------------------------------------------------
+    mcfg = planner_config(cfg)
+    planner = build_planner(mcfg).to(device)
+    start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
+    ckpt = load_checkpoint(out / "last.pt") if resume is not None else None
+    if ckpt is not None:
+        load_state_strict(planner, ckpt["model"], what=str(out / "last.pt"))
+        centres, scale = ckpt["kmeans_centres"], ckpt["kmeans_scale"]
+        start_step, start_epoch, stage, best_ade = ckpt["step"], ckpt["epoch"], ckpt["stage"], ckpt["best_ade"]
+    else:
+        feats = dataset_curvature(dataset, train_idx)
+        c, s = fit_maneuver_clusters(feats, cfg.loss.n_clusters, cfg.seed)
+        centres, scale = torch.from_numpy(c), torch.from_numpy(s)
+    for name in ("ego_tokenizer", "road_tokenizer"):
+        ffn = getattr(mcfg, name).ffn
+        if ffn.kind == "moe" and ffn.n_experts != cfg.loss.n_clusters and cfg.loss.router_anneal_steps > 0:
+            raise ValueError(f"loss.n_clusters={cfg.loss.n_clusters} must equal {name}.ffn.n_experts="
+                             f"{ffn.n_experts}: each maneuver cluster supervises one expert")
+    top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
+    n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
+    objective = Objective(planner, cfg.loss, centres, scale, top_k).to(device)
+    model: nn.Module = objective
+    if ddp.world > 1:
+        model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
+                                                    else None, find_unused_parameters=True)
+
+    batches_per_epoch = len(epoch_batches(len(train_idx), cfg.batch_size, cfg.seed, 0))
+    total_epochs = cfg.epochs + cfg.stage2.epochs
+    planned = total_epochs * batches_per_epoch
+    total_steps = min(planned, cfg.max_steps) if cfg.max_steps else planned
+
+    def stage_of(epoch: int) -> int:
+        return 1 if epoch < cfg.epochs else 2
+
+    def optimizer_for(stage_: int):
+        if stage_ == 2 and cfg.stage2.freeze_encoders:
+            for p in planner.param_groups()["encoder"]:
+                p.requires_grad_(False)
+        lr = cfg.optim.lr * (cfg.stage2.lr_scale if stage_ == 2 else 1.0)
+        steps = (cfg.epochs if stage_ == 1 else cfg.stage2.epochs) * batches_per_epoch
+        return make_optimizer(list(planner.parameters()), cfg.optim, lr, steps)
+
+    stage = stage_of(start_epoch) if ckpt is not None else 1
+    opt, sched = optimizer_for(stage)
+    if ckpt is not None:
+        if ckpt["stage"] == stage:
+            opt.load_state_dict(ckpt["optimizer"])
+            sched.load_state_dict(ckpt["scheduler"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        np.random.set_state(ckpt["rng"]["numpy"])
+
+    log = MetricsLog(out, ddp.main)
+    log.truncate(start_step)
+    local_bs = cfg.batch_size // ddp.world
+    step, epoch = start_step, start_epoch
+    t_start = time.perf_counter()
+    samples_seen = 0
+
+    def save(name: str) -> None:
+        if ddp.main:
+            save_checkpoint(out / name, build_checkpoint(planner, mcfg, cfg, opt, sched, step, epoch, stage, best_ade,
+                                                         centres, scale, dataset.scenario_names))
+
+    bar = tqdm(total=total_steps, initial=start_step, desc="imitate", unit="step", disable=not ddp.main)
+    last_val: dict[str, Any] = {}
+    try:
+        while epoch < total_epochs and step < total_steps:
+            if stage_of(epoch) != stage:
+                stage = stage_of(epoch)
+                opt, sched = optimizer_for(stage)
+            batches = epoch_batches(len(train_idx), cfg.batch_size, cfg.seed, epoch)
+            first = max(0, step - epoch * batches_per_epoch)  # > 0 when resuming inside an epoch
+            for b in batches[first:]:
+                if step >= total_steps:
+                    break
+                local = b[ddp.rank * local_bs:(ddp.rank + 1) * local_bs] if ddp.world > 1 else b
+                batch = to_device(collate([dataset[int(train_idx[i])] for i in local]), device)
+                lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
+                loss, parts, pout = model(batch, lam)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip)
+                             if cfg.optim.grad_clip > 0 else torch.tensor(0.0))
+                opt.step()
+                sched.step()
+                step += 1
+                samples_seen += len(b)
+                sps = samples_seen / max(time.perf_counter() - t_start, 1e-9)
+                bar.update()
+                bar.set_postfix(loss=f"{float(loss):.3f}", l1=f"{float(parts['train/l1']):.3f}", sps=f"{sps:.0f}")
+                if step % cfg.log_every == 0 or step == total_steps:
+                    metrics = {k: float(v) for k, v in parts.items()}
+                    metrics.update({"train/loss": float(loss), "train/lr": sched.get_last_lr()[0],
+                                    "train/lambda_router": lam, "train/grad_norm": float(grad_norm),
+                                    "charts/samples_per_s": sps, "charts/epoch": epoch, "charts/stage": stage})
+                    metrics.update(router_stats(pout.expert_indices, pout.router_logits))
+                    log.log(step, metrics)
+                if step % cfg.checkpoint_every == 0:
+                    save("last.pt")
+            if step - epoch * batches_per_epoch >= batches_per_epoch:
+                epoch += 1  # the epoch is complete
+            if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
+                last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
+                                                   scale, step, log, ddp)
+                if last_val and last_val["val/ade"] < best_ade:
+                    best_ade = last_val["val/ade"]
+                    save("best.pt")
+                save("last.pt")
+    finally:
+        bar.close()
+        log.close()
+
+    summary = {"out": str(out), "steps": step, "epochs": epoch, "train_samples": len(train_idx),
+               "val_samples": len(val_idx), "best_val_ade": best_ade,
+               "wall_s": time.perf_counter() - t_start,
+               "train_samples_per_s": samples_seen / max(time.perf_counter() - t_start, 1e-9)}
+    if ddp.main:
+        summary.update({k: v for k, v in last_val.items() if k.startswith("val/")})
+        if (out / "best.pt").is_file():
+            summary["specialisation"] = specialisation_report(out, last_val, n_experts)
+        if cfg.eval_benchmark and (out / "best.pt").is_file():
+            summary["eval"] = closed_loop_eval(cfg, out / "best.pt", out / "eval")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    if dist.is_initialized():
+        dist.barrier()
+    return summary
+
+
+def dataset_curvature(dataset: ExpertDataset, indices: np.ndarray) -> np.ndarray:
+    """Curvature features of the given samples, read without touching the rasters."""
+    out = np.empty((len(indices), 0), np.float32)
+    rows = []
+    for k in range(len(dataset.episode_paths)):
+        rows.append(dataset._episode(k)["frames", "curvature"].numpy())
+    pos, row = dataset._pos.numpy()[indices], dataset._row.numpy()[indices]
+    out = np.stack([rows[p][r] for p, r in zip(pos, row)]) if len(indices) else out
+    return out.astype(np.float64)
+
+
+def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step, log,
+                            ddp: Dist) -> dict:
+    if not val_idx or not ddp.main:
+        return {}
+    res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
+                   centres.to(device), scale.to(device))
+    log.log(step, {k: v for k, v in res.items() if k != "activation"})
+    tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m")
+    return {**res, "step": step}
+
+
+def specialisation_report(out: Path, val: dict, n_experts: int) -> dict:
+    """Per tokenizer: expert loads on validation, router entropy, collapse check, and the maneuver-cluster
+    x top-3-experts table (the paper's expert-activation figure), printed and saved as JSON and PNG."""
+    report: dict[str, Any] = {}
+    activation = val.get("activation", {})
+    for name, counts in activation.items():
+        counts_np = np.asarray(counts, dtype=np.float64)  # (K, E)
+        load = counts_np.sum(0) / max(counts_np.sum(), 1)
+        top3 = [[int(e) for e in np.argsort(-row)[:3]] if row.sum() else [] for row in counts_np]
+        report[name] = {"load": load.tolist(), "entropy": val.get(f"val_moe/{name}/entropy"),
+                        "collapsed": bool(load.min() < 0.05), "cluster_top3": top3, "counts": counts}
+        print(f"[{name} tokenizer] expert load on validation: " + " ".join(f"{x:.2f}" for x in load)
+              + f" | entropy {val.get(f'val_moe/{name}/entropy', float('nan')):.3f} nats"
+              + (" | COLLAPSED (an expert < 5%)" if load.min() < 0.05 else ""))
+        for c, t in enumerate(top3):
+            print(f"   maneuver cluster {c}: top-3 experts {t}")
+    (out / "expert_activation.json").write_text(json.dumps(report, indent=2))
+    if activation:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(activation), figsize=(4.5 * len(activation), 3.6), squeeze=False)
+        for ax, (name, counts) in zip(axes[0], activation.items()):
+            c = np.asarray(counts, dtype=np.float64)
+            frac = c / np.maximum(c.sum(1, keepdims=True), 1)
+            ax.imshow(frac, cmap="viridis", aspect="auto")
+            for k, row in enumerate(report[name]["cluster_top3"]):
+                for e in row:
+                    ax.text(e, k, "\u2713", ha="center", va="center", color="white")
+            ax.set_title(f"{name} tokenizer: expert activation")
+            ax.set_xlabel("expert")
+            ax.set_ylabel("maneuver cluster")
+            ax.set_xticks(range(n_experts))
+        fig.tight_layout()
+        fig.savefig(out / "expert_activation.png", dpi=100)
+        plt.close(fig)
+    return report
+
+
+def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path) -> dict:
+    """Evaluate ``checkpoint`` in closed loop on ``cfg.eval_benchmark``; the summary lands in ``out``."""
+    from d2p_rl.evaluate import EvalConfig, evaluate_policy
+    from d2p_rl.imitation.policy import CheckpointPolicyFactory
+
+    ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
+                       [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
+    s = evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint), out, label=f"checkpoint {checkpoint.name}")
+    return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed")}

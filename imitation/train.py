@@ -469,10 +469,10 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
                 samples_seen += len(b)
                 sps = samples_seen / max(time.perf_counter() - t_start, 1e-9)
                 bar.update()
-                bar.set_postfix(loss=f"{float(loss):.3f}", l1=f"{float(parts['train/l1']):.3f}", sps=f"{sps:.0f}")
+                bar.set_postfix(loss=f"{loss.item():.3f}", l1=f"{float(parts['train/l1']):.3f}", sps=f"{sps:.0f}")
                 if step % cfg.log_every == 0 or step == total_steps:
                     metrics = {k: float(v) for k, v in parts.items()}
-                    metrics.update({"train/loss": float(loss), "train/lr": sched.get_last_lr()[0],
+                    metrics.update({"train/loss": loss.item(), "train/lr": sched.get_last_lr()[0],
                                     "train/lambda_router": lam, "train/grad_norm": float(grad_norm),
                                     "charts/samples_per_s": sps, "charts/epoch": epoch, "charts/stage": stage})
                     metrics.update(router_stats(pout.expert_indices, pout.router_logits))

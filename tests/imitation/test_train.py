@@ -1,0 +1,139 @@
+"""Imitation training: end-to-end tiny run, overfitting, resume == uninterrupted, DDP gradients, checkpoints."""
+
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as tmp
+
+from d2p_rl import spaces as S
+from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
+from d2p_rl.config import load_config, merge_config
+from d2p_rl.imitation.collect import CollectConfig, collect
+from d2p_rl.imitation.dataset import ExpertDataset, collate
+from d2p_rl.imitation.losses import fit_maneuver_clusters
+from d2p_rl.imitation.train import ImitateConfig, Objective, imitate
+from d2p_rl.model import build_planner, load_planner_config
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    collect(load_config(CollectConfig, "collect", "smoke"), out=root)
+    return root
+
+
+def _cfg(**kw):
+    base = {"model": ["tiny"], "epochs": 2, "batch_size": 8, "val_fraction": 0.3, "log_every": 1,
+            "eval_benchmark": "", "loss": {"router_anneal_steps": 10}, "checkpoint_every": 1000}
+    for k, v in kw.items():
+        base[k] = v
+    return merge_config(ImitateConfig, base)
+
+
+def test_tiny_run_writes_checkpoints_and_metrics(data, tmp_path):
+    summary = imitate(_cfg(max_steps=3), out=tmp_path, data=data)
+    for f in ("config.yaml", "metrics.csv", "last.pt", "best.pt", "summary.json", "expert_activation.json",
+              "expert_activation.png"):
+        assert (tmp_path / f).is_file(), f
+    assert list((tmp_path / "tb").glob("events.*"))
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    for key in ("train/l1", "train/router", "train/balance", "val/ade", "val/fde", "moe/ego/load_0",
+                "moe/road/entropy"):
+        assert key in header, key
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    for key in ("model", "optimizer", "scheduler", "step", "model_config", "kmeans_centres", "versions"):
+        assert key in ckpt, key
+    assert ckpt["step"] == summary["steps"] == 3
+    assert ckpt["kmeans_centres"].shape[0] == 6
+
+
+def test_loss_decreases_when_overfitting_a_fixed_batch(data):
+    torch.manual_seed(0)
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(8)])
+    feats = np.stack([ds[i]["curvature"].numpy() for i in range(len(ds))])
+    c, s = fit_maneuver_clusters(feats.astype(np.float64), 6, 0)
+    planner = build_planner(load_planner_config("tiny"))
+    obj = Objective(planner, ImitateConfig().loss, torch.from_numpy(c), torch.from_numpy(s), {"ego": 3, "road": 3})
+    opt = torch.optim.AdamW(planner.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss, parts, _ = obj(batch, 0.03)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(parts["train/l1"]))
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_resume_equals_uninterrupted(data, tmp_path):
+    imitate(_cfg(max_steps=3), out=tmp_path / "a", data=data)
+    imitate(_cfg(max_steps=6), out=tmp_path / "a", data=data, resume=tmp_path / "a")
+    imitate(_cfg(max_steps=6), out=tmp_path / "b", data=data)
+    a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
+    assert a["step"] == b["step"] == 6
+    for k in b["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
+    rows_a = (tmp_path / "a" / "metrics.csv").read_text().splitlines()
+    assert len([r for r in rows_a[1:] if r.split(",")[0] == "6"]) >= 1
+
+
+def test_checkpoint_of_another_model_config_names_mismatched_keys(data, tmp_path):
+    imitate(_cfg(max_steps=1), out=tmp_path, data=data)
+    other = build_planner(load_planner_config("tiny", overrides=["d_model=32"]))
+    with pytest.raises(CheckpointError, match="shape mismatch"):
+        load_state_strict(other, load_checkpoint(tmp_path / "last.pt")["model"])
+    single = build_planner(load_planner_config("tiny+single"))
+    with pytest.raises(CheckpointError, match="unexpected keys"):
+        load_state_strict(single, load_checkpoint(tmp_path / "last.pt")["model"])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, root, out_dir):
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    torch.manual_seed(0)
+    grads = _grads(root, slice(rank * 4, (rank + 1) * 4), ddp=True)
+    if rank == 0:
+        torch.save(grads, os.path.join(out_dir, "ddp.pt"))
+    dist.destroy_process_group()
+
+
+def _grads(root, rows, ddp=False):
+    torch.manual_seed(0)
+    ds = ExpertDataset(root, min_future=10)
+    batch = collate([ds[i] for i in range(8)[rows]])
+    planner = build_planner(load_planner_config("tiny"))
+    loss_cfg = merge_config(ImitateConfig, {"loss": {"lambda_moe": 0.0}}).loss
+    obj = Objective(planner, loss_cfg, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    model = torch.nn.parallel.DistributedDataParallel(obj, find_unused_parameters=True) if ddp else obj
+    loss, _, _ = model(batch, 0.03)
+    loss.backward()
+    return {n: p.grad.clone() for n, p in planner.named_parameters() if p.grad is not None}
+
+
+def test_ddp_two_processes_match_single_process_gradients(data, tmp_path):
+    port = _free_port()
+    tmp.spawn(_ddp_worker, args=(2, port, str(data), str(tmp_path)), nprocs=2, join=True)
+    ddp = torch.load(tmp_path / "ddp.pt")
+    single = _grads(data, slice(0, 8))
+    assert set(ddp) == set(single)
+    for k in single:
+        torch.testing.assert_close(ddp[k], single[k], rtol=1e-4, atol=1e-6)
+
+
+def test_bad_config_values_are_named():
+    with pytest.raises(ValueError, match="loss.router_label"):
+        merge_config(ImitateConfig, {"loss": {"router_label": "fuzzy"}})
+    with pytest.raises(ValueError, match="batch_size"):
+        merge_config(ImitateConfig, {"batch_size": 0})
+    assert S.T_FUTURE == 10

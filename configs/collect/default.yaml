@@ -1,0 +1,16 @@
+# The imitation dataset: the expert on every scenario of the suite with 3 connected vehicles, each
+# episode's V2X link drawn from the ranges below. ~105 env steps and ~260 samples (61.6 kB each) per
+# episode: 160 episodes are ~17k env steps, ~42k samples, ~2.5 GB, i.e. 4-7 min at 40-75 env steps/s
+# (measured on the 2-core dev box: 32 steps/s under load 5, ~75 idle). Raise `episodes` and pass
+# --resume to extend a dataset.
+episodes: 160
+seed: 0
+scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, dense_traffic]
+env:
+  n_vehicles: 3
+  duration: 25.0
+latency_ms: [0, 200, 400, 600]
+packet_loss: [0.0, 0.2]
+pose_noise: [0.0, 0.6]
+comm_range: 150.0
+policy: expert

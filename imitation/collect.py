@@ -1,0 +1,422 @@
+"""``d2p-rl collect``: roll out the expert with randomised V2X links and write a dataset (DESIGN section 5).
+
+Episode ``i`` is a deterministic function of ``(cfg.seed, i)``: ``SeedSequence([cfg.seed, i])`` spawns the
+env seed and the generator that samples the episode's channel (latency from ``latency_ms``, packet loss
+and pose noise uniform in their ``[lo, hi]``), and the scenario is ``scenarios[i % len(scenarios)]``.
+Each episode gets a fresh env and policy, so nothing carries over between episodes and a resumed
+collection equals an uninterrupted one.
+
+Every completed episode is written to a temporary directory and renamed into place, then the manifest
+is rewritten atomically; a killed run therefore leaves only complete episodes (plus a temporary
+directory the loader ignores) and ``--resume`` redoes exactly the missing ones. The format and the
+labels are described in :mod:`d2p_rl.imitation.dataset`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import os
+import platform
+import shutil
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tensordict
+import torch
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from d2p_rl import spaces as S
+from d2p_rl.config import ConfigError, check_choice, check_range, to_dict, to_yaml
+from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
+from d2p_rl.envs.core import V2XParallelEnv
+from d2p_rl.envs.policies import POLICIES
+from d2p_rl.envs.scenarios import SCENARIOS
+from d2p_rl.envs.scoring import STATUS
+from d2p_rl.geometry import world_to_frame, wrap_angle
+from d2p_rl.imitation.dataset import (
+    CURVATURE_FEATURES,
+    EPISODE_DATA,
+    EPISODE_META,
+    EPISODES_DIR,
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST,
+    MIN_ARC,
+    discover_episodes,
+    episode_dir,
+    load_manifest,
+)
+
+MAX_LATENCY_MS = ChannelConfig().max_latency_ms
+
+
+@dataclass
+class CollectConfig:
+    """``d2p-rl collect``: which episodes to roll out and the ranges their V2X links are drawn from."""
+
+    episodes: int = 160  # episodes 0 .. episodes-1 (resume with a larger value to extend a dataset)
+    seed: int = 0  # collection seed: episode i is a function of (seed, i)
+    scenarios: list[str] = field(default_factory=lambda: list(SCENARIOS))  # cycled over episodes
+    env: EnvConfig = field(default_factory=EnvConfig)  # env.scenario is ignored: `scenarios` picks it
+    latency_ms: list[int] = field(default_factory=lambda: [0, 200, 400, 600])  # choices, multiples of 200
+    packet_loss: list[float] = field(default_factory=lambda: [0.0, 0.2])  # [lo, hi] probability, uniform
+    pose_noise: list[float] = field(default_factory=lambda: [0.0, 0.6])  # [lo, hi] std [m] and [deg], uniform
+    comm_range: float = 150.0  # [m]
+    policy: str = "expert"  # a name in d2p_rl.envs.POLICIES
+
+    def __post_init__(self) -> None:
+        check_range("episodes", self.episodes, 1)
+        check_range("seed", self.seed, 0)
+        if not self.scenarios:
+            raise ValueError(f"scenarios is empty; list one or more of: {', '.join(SCENARIOS)}")
+        for i, name in enumerate(self.scenarios):
+            check_choice(f"scenarios[{i}]", name, list(SCENARIOS))
+        if not self.latency_ms:
+            raise ValueError("latency_ms is empty; list one or more latencies in ms (multiples of 200)")
+        for i, v in enumerate(self.latency_ms):
+            check_choice(f"latency_ms[{i}]", v, list(range(0, MAX_LATENCY_MS + 1, LATENCY_STEP_MS)))
+        _check_interval("packet_loss", self.packet_loss, 0.0, 1.0)
+        _check_interval("pose_noise", self.pose_noise, 0.0, None)
+        check_range("comm_range", self.comm_range, 0.0)
+        check_choice("policy", self.policy, list(POLICIES))
+
+
+def _check_interval(name: str, value: list[float], lo: float, hi: float | None) -> None:
+    if len(value) != 2:
+        raise ValueError(f"{name}={list(value)!r} must be an interval [lo, hi] of 2 values")
+    check_range(f"{name}[0]", value[0], lo, hi)
+    check_range(f"{name}[1]", value[1], value[0], hi)
+
+
+@dataclass
+class EpisodeSpec:
+    """Everything that determines episode ``index`` of a collection."""
+
+    index: int
+    scenario: str
+    env_seed: int
+    env: EnvConfig
+    channel: ChannelConfig
+
+
+def episode_spec(cfg: CollectConfig, index: int) -> EpisodeSpec:
+    """The scenario, env seed and channel of episode ``index``: a pure function of ``(cfg, index)``."""
+    env_ss, channel_ss = np.random.SeedSequence([cfg.seed, index]).spawn(2)
+    env_seed = int(np.random.default_rng(env_ss).integers(2**31 - 1))
+    rng = np.random.default_rng(channel_ss)
+    channel = ChannelConfig(
+        latency_ms=int(rng.choice(cfg.latency_ms)),
+        packet_loss=float(rng.uniform(*cfg.packet_loss)),
+        pose_noise=float(rng.uniform(*cfg.pose_noise)),
+        comm_range=float(cfg.comm_range),
+    )
+    scenario = cfg.scenarios[index % len(cfg.scenarios)]
+    env = dataclasses.replace(cfg.env, scenario=scenario, render_mode=None)
+    return EpisodeSpec(index, scenario, env_seed, env, channel)
+
+
+def future_labels(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labels of every step of one vehicle from its world poses ``(L, 3)`` at steps ``0 .. L-1``.
+
+    Returns ``waypoints (L, T_f, 2)``: its positions at t+1..t+T_f in its frame at t (past its last step
+    the last position is repeated), ``valid (L, T_f)`` and ``curvature (L, 4)`` (``CURVATURE_FEATURES``,
+    from the true headings, so that a standing vehicle has a defined feature).
+    """
+    L, F = len(poses), S.T_FUTURE
+    waypoints = np.zeros((L, F, 2), np.float64)
+    valid = np.zeros((L, F), bool)
+    curvature = np.zeros((L, len(CURVATURE_FEATURES)), np.float64)
+    k = np.arange(1, F + 1)
+    half = F // 2
+    for t in range(L):
+        idx = np.minimum(t + k, L - 1)
+        valid[t] = t + k <= L - 1
+        waypoints[t] = world_to_frame(poses[idx, :2], poses[t])
+        heading = poses[np.concatenate([[t], idx]), 2]
+        yaw = np.concatenate([[0.0], np.cumsum(wrap_angle(-np.diff(heading)))])  # ego frame: left positive
+        pts = np.concatenate([np.zeros((1, 2)), waypoints[t]])
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        curvature[t] = (yaw[half] / max(arc[half], MIN_ARC),
+                        (yaw[F] - yaw[half]) / max(arc[F] - arc[half], MIN_ARC),
+                        yaw[F], arc[F])
+    return waypoints.astype(np.float32), valid, curvature.astype(np.float32)
+
+
+@dataclass
+class EpisodeRecord:
+    """One rolled-out episode, ready to write: ``frames`` rows sorted by (vehicle, step)."""
+
+    spec: EpisodeSpec
+    frames: dict[str, np.ndarray]
+    routes: dict[str, np.ndarray]
+    meta: dict
+
+
+def _pose(vehicle) -> tuple[float, float, float]:
+    return float(vehicle.position[0]), float(vehicle.position[1]), float(vehicle.heading)
+
+
+def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
+    """Run episode ``index`` with ``cfg.policy`` and gather one frame per live vehicle per step."""
+    spec = episode_spec(cfg, index)
+    t0 = time.perf_counter()
+    env = V2XParallelEnv(spec.env, spec.channel)
+    policy = POLICIES[cfg.policy]()
+    obs, _ = env.reset(seed=spec.env_seed)
+    policy.reset(env)
+    buffers: dict[str, dict[str, list]] = {a: defaultdict(list) for a in env.vehicle_agents}
+
+    def record(obs: dict) -> None:
+        for a in env.vehicle_agents:
+            if a not in obs:
+                continue
+            o, b = obs[a], buffers[a]
+            b["bev"].append(o["bev"][-1])
+            b["rsu_bev"].append(o["rsu_bev"][-1])
+            for key in ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed"):
+                b[key].append(o[key])
+            b["pose"].append(_pose(env.vehicles[a].ego))
+            b["step"].append(env.step_count)
+
+    record(obs)
+    while env.agents:
+        obs, _, _, _, _ = env.step(policy.act(env, obs))
+        record(obs)
+    dtypes = {"bev": np.uint8, "rsu_bev": np.uint8, "rsu_pose": np.float32, "rsu_valid": np.uint8,
+              "rsu_age": np.float32, "target": np.float32, "command": np.uint8, "speed": np.float32,
+              "pose": np.float64, "step": np.int16}
+    parts: dict[str, list[np.ndarray]] = defaultdict(list)
+    routes: dict[str, list] = defaultdict(list)
+    offset = 0
+    for j, a in enumerate(env.vehicle_agents):
+        b = buffers[a]
+        n = len(b["step"])
+        if b["step"] != list(range(n)):
+            raise RuntimeError(f"{a}: observed at steps {b['step'][:3]}..., expected 0..{n - 1} contiguous")
+        for key, dtype in dtypes.items():
+            parts[key].append(np.asarray(b[key]).astype(dtype))
+        parts["vehicle"].append(np.full(n, j, np.int8))
+        wps, valid, curv = future_labels(np.asarray(b["pose"], np.float64))
+        parts["waypoints"].append(wps)
+        parts["waypoints_valid"].append(valid)
+        parts["curvature"].append(curv)
+        sc = env.vehicles[a].score
+        for key, value in (("status", STATUS[sc.status]), ("ds", sc.ds), ("rc", sc.rc),
+                           ("is", sc.infraction_score), ("offset", offset), ("length", n)):
+            routes[key].append(value)
+        offset += n
+    frames = {k: np.concatenate(v) for k, v in parts.items()}
+    route_arrays = {"status": np.asarray(routes["status"], np.uint8),
+                    **{k: np.asarray(routes[k], np.float32) for k in ("ds", "rc", "is")},
+                    **{k: np.asarray(routes[k], np.int64) for k in ("offset", "length")}}
+    statuses = [env.vehicles[a].score.status for a in env.vehicle_agents]
+    meta = {
+        "index": index, "scenario": spec.scenario, "scenario_index": list(SCENARIOS).index(spec.scenario),
+        "env_seed": spec.env_seed, "episode_seed": int(env.episode_seed),
+        "channel": dataclasses.asdict(spec.channel), "steps": int(env.step_count), "frames": int(offset),
+        "crashed": "crashed" in statuses,
+        "routes": [{"vehicle": j, "status": statuses[j], "ds": float(route_arrays["ds"][j]),
+                    "rc": float(route_arrays["rc"][j]), "is": float(route_arrays["is"][j]),
+                    "frames": int(route_arrays["length"][j])} for j in range(len(statuses))],
+        "rollout_s": time.perf_counter() - t0,
+    }
+    return EpisodeRecord(spec, frames, route_arrays, meta)
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def write_episode(root: Path, record: EpisodeRecord) -> dict:
+    """Write ``record`` as a memory-mapped TensorDict in a temporary directory, then rename it into place.
+
+    Returns the episode's metadata (also written as ``episode.json``) with its size in bytes.
+    """
+    index = record.spec.index
+    final = episode_dir(root, index)
+    if final.exists():
+        raise FileExistsError(f"{final} already exists: episode {index} was collected before")
+    tmp = final.parent / f".{final.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    t0 = time.perf_counter()
+    n = len(record.frames["step"])
+    td = TensorDict({
+        "frames": TensorDict({k: torch.from_numpy(v) for k, v in record.frames.items()}, batch_size=[n]),
+        "routes": TensorDict({k: torch.from_numpy(v) for k, v in record.routes.items()},
+                             batch_size=[len(record.routes["status"])]),
+    }, batch_size=[])
+    td.memmap_(prefix=tmp / EPISODE_DATA)
+    meta = dict(record.meta)
+    meta["write_s"] = time.perf_counter() - t0
+    meta["seconds"] = meta["rollout_s"] + meta["write_s"]
+    meta["bytes"] = _dir_bytes(tmp)
+    (tmp / EPISODE_META).write_text(json.dumps(meta, indent=1))
+    os.rename(tmp, final)
+    return meta
+
+
+def versions() -> dict[str, str]:
+    """Versions of everything that shapes the data (recorded in the manifest)."""
+    def dist(name: str) -> str:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return "unknown"
+
+    return {"d2p_rl": dist("d2p-rl"), "torch": torch.__version__, "tensordict": tensordict.__version__,
+            "highway-env": dist("highway-env"), "numpy": np.__version__, "python": platform.python_version()}
+
+
+def _schema() -> dict:
+    T, F = S.T_HIST, S.T_FUTURE
+    ego, rsu = [len(S.EGO_CHANNELS), *S.EGO_GRID.shape], [len(S.RSU_CHANNELS), *S.RSU_GRID.shape]
+    return {
+        "frames": {"bev": ["uint8", ego], "rsu_bev": ["uint8", rsu], "rsu_pose": ["float32", [3]],
+                   "rsu_valid": ["uint8", [1]], "rsu_age": ["float32", [1]], "target": ["float32", [2]],
+                   "command": ["uint8", [len(S.COMMANDS)]], "speed": ["float32", [1]], "pose": ["float64", [3]],
+                   "vehicle": ["int8", []], "step": ["int16", []], "waypoints": ["float32", [F, 2]],
+                   "waypoints_valid": ["bool", [F]], "curvature": ["float32", [len(CURVATURE_FEATURES)]]},
+        "routes": {"status": ["uint8", []], "ds": ["float32", []], "rc": ["float32", []], "is": ["float32", []],
+                   "offset": ["int64", []], "length": ["int64", []]},
+        "history": T, "future": F, "policy_dt": S.POLICY_DT,
+        "curvature_features": list(CURVATURE_FEATURES), "min_arc": MIN_ARC,
+        "labels": "waypoints[k] = world position at t+k+1 in the vehicle's frame at t (x forward, y left); "
+                  "missing steps repeat the last position and are False in waypoints_valid",
+    }
+
+
+def _stats(episodes: list[dict]) -> dict:
+    samples = sum(e["frames"] for e in episodes)
+    nbytes = sum(e["bytes"] for e in episodes)
+    seconds = sum(e["seconds"] for e in episodes)
+    routes = [r for e in episodes for r in e["routes"]]
+    return {
+        "episodes": len(episodes), "samples": samples, "bytes": nbytes,
+        "bytes_per_sample": nbytes / samples if samples else 0.0,
+        "samples_per_s": samples / seconds if seconds else 0.0,
+        "routes": len(routes), "crashed_routes": sum(r["status"] == "crashed" for r in routes),
+        "crashed_episodes": sum(e["crashed"] for e in episodes),
+        "mean_ds": float(np.mean([r["ds"] for r in routes])) if routes else 0.0,
+    }
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _write_metrics(path: Path, episodes: list[dict]) -> None:
+    """``metrics.csv``: one row per completed episode (channel drawn, frames, route outcomes, timing)."""
+    header = ["episode", "scenario", "latency_ms", "packet_loss", "pose_noise", "steps", "frames", "mean_ds",
+              "crashed_routes", "seconds", "bytes"]
+    rows = [",".join(header)]
+    for e in episodes:
+        ch = e["channel"]
+        rows.append(",".join(str(x) for x in (
+            e["index"], e["scenario"], ch["latency_ms"], f"{ch['packet_loss']:.4f}", f"{ch['pose_noise']:.4f}",
+            e["steps"], e["frames"], f"{np.mean([r['ds'] for r in e['routes']]):.2f}",
+            sum(r["status"] == "crashed" for r in e["routes"]), f"{e['seconds']:.3f}", e["bytes"])))
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text("\n".join(rows) + "\n")
+    os.replace(tmp, path)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
+    """Resuming must not mix episodes of two configurations: everything but ``episodes`` must match."""
+    old = _flatten(manifest["config"])
+    new = _flatten(json.loads(json.dumps(to_dict(cfg))))
+    diff = sorted(k for k in set(old) | set(new) if k != "episodes" and old.get(k) != new.get(k))
+    if diff:
+        details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff)
+        raise ConfigError(f"--resume: the config differs from the one {root} was collected with ({details}); "
+                          "only 'episodes' may change")
+
+
+def _default_out() -> Path:
+    return Path("runs/collect") / time.strftime("%Y%m%d-%H%M%S")
+
+
+def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -> dict:
+    """Collect episodes ``0 .. cfg.episodes-1`` into ``out`` (default ``runs/collect/<timestamp>``).
+
+    With ``resume`` an existing dataset in ``out`` is continued: episodes already on disk are kept,
+    leftover temporary directories are removed and the missing episodes are collected. Without it,
+    ``out`` must not hold a dataset yet. Prints and returns throughput (samples/s) and bytes per sample.
+    """
+    root = Path(out) if out is not None else _default_out()
+    has_dataset = (root / MANIFEST).is_file() or bool(discover_episodes(root))
+    if has_dataset and not resume:
+        raise ConfigError(f"{root} already holds a dataset; pass --resume to continue it or choose another --out")
+    created = time.strftime("%Y-%m-%dT%H:%M:%S")
+    if has_dataset:
+        previous = load_manifest(root)
+        _check_resumable(previous, cfg, root)
+        created = previous.get("created", created)
+    (root / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
+    for leftover in (root / EPISODES_DIR).glob(".*.tmp-*"):
+        shutil.rmtree(leftover)  # a killed run's unfinished episode: redone below
+    episodes = {i: json.loads((p / EPISODE_META).read_text()) for i, p in discover_episodes(root)}
+    (root / "config.yaml").write_text(to_yaml(cfg))
+    manifest = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "created": created,
+        "config": to_dict(cfg), "versions": versions(), "schema": _schema(),
+        "seeds": {"seed": cfg.seed, "derivation": "episode i: SeedSequence([seed, i]).spawn(2) -> "
+                  "(env seed, channel sampling rng); scenario = scenarios[i % len(scenarios)]"},
+        "scenario_names": list(SCENARIOS), "status_codes": dict(STATUS),
+    }
+
+    def save() -> dict:
+        done = [episodes[i] for i in sorted(episodes)]
+        keys = ("index", "scenario", "env_seed", "channel", "frames", "steps", "crashed", "routes", "bytes", "seconds")
+        manifest["episodes"] = [{"dir": f"{EPISODES_DIR}/{e['index']:06d}", **{k: e[k] for k in keys}} for e in done]
+        manifest["stats"] = _stats(done)
+        _write_json_atomic(root / MANIFEST, manifest)
+        _write_metrics(root / "metrics.csv", done)
+        return manifest["stats"]
+
+    save()
+    todo = [i for i in range(cfg.episodes) if i not in episodes]
+    t0 = time.perf_counter()
+    new_samples = 0
+    with tqdm(total=len(todo), desc="collect", unit="ep") as bar:
+        for i in todo:
+            meta = write_episode(root, rollout_episode(cfg, i))
+            episodes[i] = meta
+            save()
+            new_samples += meta["frames"]
+            bar.set_postfix(samples=new_samples, samples_s=f"{new_samples / (time.perf_counter() - t0):.0f}")
+            bar.update()
+    elapsed = time.perf_counter() - t0
+    stats = save()
+    summary = {
+        "out": str(root), "episodes": stats["episodes"], "new_episodes": len(todo), "samples": stats["samples"],
+        "new_samples": new_samples, "seconds": elapsed,
+        "samples_per_s": new_samples / elapsed if new_samples else stats["samples_per_s"],
+        "dataset_samples_per_s": stats["samples_per_s"], "bytes_per_sample": stats["bytes_per_sample"],
+        "bytes": stats["bytes"], "routes": stats["routes"], "crashed_routes": stats["crashed_routes"],
+        "crashed_episodes": stats["crashed_episodes"], "mean_ds": stats["mean_ds"],
+    }
+    _write_json_atomic(root / "summary.json", summary)
+    print(f"collected {len(todo)} new episodes ({new_samples} samples) in {elapsed:.1f} s: "
+          f"{summary['samples_per_s']:.1f} samples/s; dataset {stats['episodes']} episodes, {stats['samples']} "
+          f"samples, {stats['bytes'] / 2**20:.1f} MiB, {stats['bytes_per_sample']:.0f} bytes/sample, "
+          f"{stats['crashed_routes']}/{stats['routes']} routes crashed -> {root}")
+    return summary

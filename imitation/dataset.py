@@ -1,0 +1,265 @@
+"""The expert-demonstration dataset written by ``d2p-rl collect``, and its loader (DESIGN section 5).
+
+On-disk format (``FORMAT_VERSION``)::
+
+    ROOT/
+      manifest.json            config, seeds, versions, schema, the completed episodes, throughput
+      config.yaml              the resolved CollectConfig
+      summary.json             what the last ``collect`` run returned
+      metrics.csv              one row per completed episode: channel drawn, frames, mean DS, crashes, timing
+      episodes/
+        000000/                one directory per completed episode (renamed atomically when complete)
+          episode.json         scenario, env seed, channel parameters, per-vehicle route status and DS
+          data/                a memory-mapped TensorDict (``TensorDict.load_memmap``), batch size []:
+            frames/            batch [N]: one row per vehicle per step, sorted by (vehicle, step)
+            routes/            batch [V]: one row per connected vehicle
+        .000001.tmp-<pid>/     an episode being written (or left by a killed run): ignored, redone on resume
+
+``frames`` stores only what is new at each step; histories are rebuilt here at load time exactly as
+the env builds them (``_perceive(first=True)`` in ``d2p_rl.envs.core``): the ego history repeats the
+episode's first frame for ``t - k < 0``, the RSU history holds what was delivered at each step, zeros
+before the first step.
+
+==================  =========  ==========  =========================================================
+frames key          dtype      shape       meaning
+==================  =========  ==========  =========================================================
+bev                 uint8      [C, H, W]   the vehicle's own raster at t (``obs["bev"][-1]``)
+rsu_bev             uint8      [Cr, H, W]  the RSU frame delivered at t (``obs["rsu_bev"][-1]``)
+rsu_pose            float32    [3]         as observed (with pose noise)
+rsu_valid           uint8      [1]         0 / 1
+rsu_age             float32    [1]         [s]
+target              float32    [2]         [m], ego frame
+command             uint8      [3]         one-hot over ``d2p_rl.spaces.COMMANDS``
+speed               float32    [1]         [m/s]
+pose                float64    [3]         privileged world pose (x, y, heading) at t, for diagnostics
+vehicle             int8       []          index i of ``vehicle_i``
+step                int16      []          policy step t
+waypoints           float32    [10, 2]     label: the vehicle's actual positions at t+1..t+10 in its frame at t
+waypoints_valid     bool       [10]        False where t+k is past the vehicle's last step
+curvature           float32    [4]         ``CURVATURE_FEATURES`` of that future path (K-means input)
+==================  =========  ==========  =========================================================
+
+``routes``: ``status`` uint8 (``d2p_rl.envs.scoring.STATUS`` code of how the route ended), ``ds``, ``rc``,
+``is`` float32 (the route's final score), ``offset``, ``length`` int64 (its rows in ``frames``).
+
+Incomplete futures: a sample whose vehicle's route ended (arrival, crash, blockage) or whose episode
+was truncated within the next 2 s is *kept*, with ``waypoints_valid`` False for the missing steps; a
+missing waypoint repeats the last known position (so an unmasked loss sees "stop there", never a
+jump to the origin) and the curvature feature covers the known part only. The loader drops samples with
+fewer than ``min_future`` valid waypoints (default 1: only the terminal frame of each route, which has no
+future at all); pass ``min_future=10`` for complete futures only, or use the mask in the loss.
+
+Crashes: ``routes.status`` flags each vehicle (``episode.json`` holds the same per vehicle plus a
+per-episode ``crashed`` flag). By default the loader keeps only vehicles whose route did not end in a
+crash (``exclude_status=("crashed",)``): an expert that crashed is not a demonstration.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch.utils.data import Dataset
+
+from d2p_rl import spaces as S
+from d2p_rl.envs.scoring import STATUS
+
+FORMAT = "d2p-rl/expert-demonstrations"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+EPISODES_DIR = "episodes"
+EPISODE_META = "episode.json"
+EPISODE_DATA = "data"
+EPISODE_NAME = re.compile(r"^\d{6}$")  # a completed episode; a temporary one starts with "."
+MAX_VEHICLES = 4  # route_id = episode * MAX_VEHICLES + vehicle (EnvConfig allows 1..4 vehicles)
+# The curvature feature of a future path, in the ego frame at t (yaw counter-clockwise = left positive):
+#   kappa_near  [1/m] heading change over waypoints 0..5 divided by the arc length driven (floored at MIN_ARC)
+#   kappa_far   [1/m] the same over waypoints 5..10
+#   yaw_change  [rad] total heading change over the 2 s
+#   length      [m]   arc length driven over the 2 s (separates stopping from driving)
+CURVATURE_FEATURES = ("kappa_near", "kappa_far", "yaw_change", "length")
+MIN_ARC = 1.0  # [m] floor of the arc length in kappa: a standing vehicle has curvature ~0, not noise / 0
+FLOAT_KEYS = ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed")
+
+
+def episode_dir(root: Path, index: int) -> Path:
+    """Where completed episode ``index`` lives."""
+    return Path(root) / EPISODES_DIR / f"{index:06d}"
+
+
+def load_manifest(root: Path | str) -> dict:
+    """The dataset's ``manifest.json`` (written when collection starts, updated after every episode)."""
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by 'd2p-rl collect'")
+    manifest = json.loads(path.read_text())
+    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: format {manifest.get('format')!r} v{manifest.get('format_version')} is not "
+                         f"{FORMAT!r} v{FORMAT_VERSION}")
+    return manifest
+
+
+def discover_episodes(root: Path | str) -> list[tuple[int, Path]]:
+    """Completed episodes under ``root``, as sorted ``(index, directory)`` pairs.
+
+    The directories are the source of truth (a run killed between renaming an episode into place and
+    updating the manifest loses nothing); temporary ``.NNNNNN.tmp-*`` directories are not listed.
+    """
+    folder = Path(root) / EPISODES_DIR
+    if not folder.is_dir():
+        return []
+    out = []
+    for p in folder.iterdir():
+        if p.is_dir() and EPISODE_NAME.match(p.name) and (p / EPISODE_META).is_file() \
+                and (p / EPISODE_DATA / "meta.json").is_file():
+            out.append((int(p.name), p))
+    return sorted(out)
+
+
+def rebuild_rows(offset: int, step: int, T: int = S.T_HIST) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of a vehicle's history at ``step`` (oldest first) and which of them lie before step 0.
+
+    Clamping to the first row reproduces the env's ego history; the mask zeroes the RSU history.
+    """
+    steps = step - (T - 1) + np.arange(T)
+    return offset + np.maximum(steps, 0), steps < 0
+
+
+def _cat(parts: list[np.ndarray]) -> torch.Tensor:
+    return torch.from_numpy(np.concatenate(parts).astype(np.int64)) if parts else torch.zeros(0, dtype=torch.int64)
+
+
+class ExpertDataset(Dataset):
+    """Samples of an expert dataset with their histories rebuilt; see the module docstring.
+
+    ``dataset[i]`` is a dict of tensors: the vehicle observation keys of ``d2p_rl.spaces``
+    (``bev`` uint8 [T, C, H, W], ``rsu_bev`` uint8 [T, Cr, H, W], the rest float32 of their observation
+    shapes), the label ``waypoints`` float32 [10, 2] with ``waypoints_valid`` bool [10], ``curvature``
+    float32 [4], and int64 scalars ``scenario`` (index into ``scenario_names``), ``episode``, ``vehicle``,
+    ``route_id`` and ``step``. Only small per-frame index arrays are read at construction; rasters are
+    read from the memory maps on access (each worker process opens its own maps).
+    """
+
+    def __init__(self, root: Path | str, exclude_status: Sequence[str] = ("crashed",), min_future: int = 1,
+                 episodes: Sequence[int] | None = None) -> None:
+        self.root = Path(root)
+        self.manifest = load_manifest(self.root)
+        for s in exclude_status:
+            if s not in STATUS:
+                raise ValueError(f"exclude_status: unknown route status {s!r}; choose from: {', '.join(STATUS)}")
+        if not 0 <= min_future <= S.T_FUTURE:
+            raise ValueError(f"min_future={min_future} is out of range; allowed: [0, {S.T_FUTURE}]")
+        self.exclude_status = tuple(exclude_status)
+        self.min_future = min_future
+        self.scenario_names: list[str] = list(self.manifest["scenario_names"])
+        found = discover_episodes(self.root)
+        if episodes is not None:
+            wanted = set(episodes)
+            found = [(i, p) for i, p in found if i in wanted]
+        self.episode_indices = [i for i, _ in found]
+        self.episode_paths = [p / EPISODE_DATA for _, p in found]
+        self.episode_meta = [json.loads((p / EPISODE_META).read_text()) for _, p in found]
+        excluded = [STATUS[s] for s in self.exclude_status]
+        pos, rows, vehicle, step, offset = [], [], [], [], []
+        for k, path in enumerate(self.episode_paths):
+            td = TensorDict.load_memmap(path)
+            veh = td["frames", "vehicle"].numpy().astype(np.int64)
+            keep = td["frames", "waypoints_valid"].numpy().sum(axis=1) >= min_future
+            status = td["routes", "status"].numpy()
+            keep &= ~np.isin(status[veh], excluded)
+            idx = np.nonzero(keep)[0]
+            pos.append(np.full(len(idx), k, np.int64))
+            rows.append(idx)
+            vehicle.append(veh[idx])
+            step.append(td["frames", "step"].numpy()[idx].astype(np.int64))
+            offset.append(td["routes", "offset"].numpy()[veh[idx]])
+        self._pos, self._row, self._vehicle, self._step, self._offset = map(_cat, (pos, rows, vehicle, step, offset))
+        ep = torch.tensor(self.episode_indices, dtype=torch.int64)
+        self.episode = ep[self._pos] if len(ep) else torch.zeros(0, dtype=torch.int64)
+        self.vehicle = self._vehicle
+        self.route_ids = self.episode * MAX_VEHICLES + self.vehicle
+        scen = torch.tensor([m["scenario_index"] for m in self.episode_meta], dtype=torch.int64)
+        self.scenario = scen[self._pos] if len(scen) else torch.zeros(0, dtype=torch.int64)
+        self._tds: dict[int, dict[str, torch.Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self._row)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_tds"] = {}  # memory maps are reopened in each worker
+        return state
+
+    def _episode(self, k: int) -> dict[str, torch.Tensor]:
+        """Episode ``k``'s frames as plain tensors over the memory maps (opened once per process).
+
+        ``as_subclass`` drops ``MemoryMappedTensor``'s per-index bookkeeping (10x faster indexing); the
+        storage stays the mapped file, so only the rows indexed are read.
+        """
+        frames = self._tds.get(k)
+        if frames is None:
+            td = TensorDict.load_memmap(self.episode_paths[k])["frames"]
+            frames = self._tds[k] = {key: value.as_subclass(torch.Tensor) for key, value in td.items()}
+        return frames
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for a dataset of {len(self)} samples")
+        k, row = int(self._pos[i]), int(self._row[i])
+        frames = self._episode(k)
+        hist, before = rebuild_rows(int(self._offset[i]), int(self._step[i]))
+        hist_t = torch.from_numpy(hist)
+        rsu = frames["rsu_bev"][hist_t]
+        rsu[torch.from_numpy(before)] = 0
+        item = {"bev": frames["bev"][hist_t], "rsu_bev": rsu}
+        for key in FLOAT_KEYS:
+            item[key] = frames[key][row].clone().to(torch.float32)  # a copy: the maps are writable
+        item["waypoints"] = frames["waypoints"][row].clone()
+        item["waypoints_valid"] = frames["waypoints_valid"][row].clone()
+        item["curvature"] = frames["curvature"][row].clone()
+        item["scenario"] = self.scenario[i].clone()
+        item["episode"] = self.episode[i].clone()
+        item["vehicle"] = self.vehicle[i].clone()
+        item["route_id"] = self.route_ids[i].clone()
+        item["step"] = self._step[i].clone()
+        return item
+
+    def routes(self) -> list[dict]:
+        """Every route of the loaded episodes (filtered or not): episode, vehicle, route_id, status, ds, rc, is."""
+        out = []
+        for index, meta in zip(self.episode_indices, self.episode_meta):
+            for r in meta["routes"]:
+                out.append({"episode": index, "route_id": index * MAX_VEHICLES + r["vehicle"], **r})
+        return out
+
+
+def collate(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack a list of :class:`ExpertDataset` items into a dict of batched tensors (for ``DataLoader``)."""
+    if not items:
+        raise ValueError("collate: empty batch")
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def split_by_route(dataset: ExpertDataset, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Train / validation sample indices of ``dataset``, split by route (episode, vehicle), not by frame.
+
+    Consecutive frames of one route are nearly identical, so a frame-level split would leak them into
+    validation. A seeded permutation of the routes present in ``dataset`` assigns
+    ``round(val_fraction * routes)`` of them (at least one when ``val_fraction > 0`` and there are two or
+    more routes) to validation.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction={val_fraction!r} is out of range; allowed: [0, 1)")
+    ids = dataset.route_ids.numpy()
+    routes = np.unique(ids)
+    n_val = int(round(val_fraction * len(routes)))
+    if val_fraction > 0 and len(routes) >= 2:
+        n_val = min(max(n_val, 1), len(routes) - 1)
+    val_routes = np.random.default_rng(seed).permutation(routes)[:n_val]
+    is_val = np.isin(ids, val_routes)
+    return np.nonzero(~is_val)[0].tolist(), np.nonzero(is_val)[0].tolist()

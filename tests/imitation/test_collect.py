@@ -1,0 +1,249 @@
+"""``d2p-rl collect``: the written dataset equals what the env produced; resume equals one uninterrupted run."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from d2p_rl import spaces as S
+from d2p_rl.config import ConfigError, load_config, merge_config
+from d2p_rl.envs import POLICIES, V2XParallelEnv
+from d2p_rl.envs.scoring import STATUS
+from d2p_rl.geometry import world_to_frame
+from d2p_rl.imitation import collect as collect_module
+from d2p_rl.imitation.collect import CollectConfig, collect, episode_spec
+from d2p_rl.imitation.dataset import EPISODE_DATA, ExpertDataset, discover_episodes, episode_dir, load_manifest
+
+
+def small_config(**overrides) -> CollectConfig:
+    data = {"episodes": 1, "seed": 5, "scenarios": ["vru_emerging", "occluded_crossing"],
+            "env": {"n_vehicles": 2, "duration": 3.0}, "latency_ms": [0], "packet_loss": [0.3, 0.3],
+            "pose_noise": [0.4, 0.4]}
+    data.update(overrides)
+    return merge_config(CollectConfig, data, origin="test")
+
+
+def replay(cfg: CollectConfig, index: int):
+    """Run episode ``index`` ourselves: per step, each live vehicle's observation and world pose."""
+    spec = episode_spec(cfg, index)
+    env = V2XParallelEnv(spec.env, spec.channel)
+    policy = POLICIES[cfg.policy]()
+    obs, _ = env.reset(seed=spec.env_seed)
+    policy.reset(env)
+    steps = []
+
+    def record(obs):
+        steps.append({a: ({k: np.copy(v) for k, v in obs[a].items()},
+                          (float(env.vehicles[a].ego.position[0]), float(env.vehicles[a].ego.position[1]),
+                           float(env.vehicles[a].ego.heading)))
+                      for a in env.vehicle_agents if a in obs})
+
+    record(obs)
+    while env.agents:
+        obs, _, _, _, _ = env.step(policy.act(env, obs))
+        record(obs)
+    return steps, {a: v.score.status for a, v in env.vehicles.items()}
+
+
+def episode_tensors(root) -> dict[int, TensorDict]:
+    return {i: TensorDict.load_memmap(p / EPISODE_DATA) for i, p in discover_episodes(root)}
+
+
+def assert_same_dataset(a, b) -> None:
+    ta, tb = episode_tensors(a), episode_tensors(b)
+    assert sorted(ta) == sorted(tb)
+    for i in ta:
+        assert set(ta[i].keys(True, True)) == set(tb[i].keys(True, True))
+        for key in ta[i].keys(True, True):
+            assert torch.equal(ta[i][key], tb[i][key]), (i, key)
+
+
+@pytest.mark.parametrize("latency", [0, 400])
+def test_dataset_round_trips_to_what_the_env_produced(tmp_path, latency):
+    cfg = small_config(latency_ms=[latency])
+    collect(cfg, out=tmp_path)
+    steps, statuses = replay(cfg, 0)
+    ds = ExpertDataset(tmp_path, exclude_status=(), min_future=0)
+    assert len(ds) == sum(len(s) for s in steps)
+    seen = set()
+    for i in range(len(ds)):
+        item = ds[i]
+        a, t = f"vehicle_{int(item['vehicle'])}", int(item["step"])
+        seen.add((a, t))
+        obs, pose = steps[t][a]
+        assert item["bev"].shape == (S.T_HIST, len(S.EGO_CHANNELS), *S.EGO_GRID.shape)
+        for key in S.VEHICLE_OBS_KEYS:  # full rebuilt histories and the current scalars, bit for bit
+            expected = torch.from_numpy(obs[key])
+            assert item[key].dtype == (torch.uint8 if key in ("bev", "rsu_bev") else torch.float32), key
+            assert torch.equal(item[key], expected), (a, t, key)
+        for k in range(1, S.T_FUTURE + 1):
+            later = steps[t + k].get(a) if t + k < len(steps) else None
+            if later is not None:
+                assert bool(item["waypoints_valid"][k - 1])
+                np.testing.assert_allclose(item["waypoints"][k - 1].numpy(),
+                                           world_to_frame(np.array(later[1][:2]), pose), atol=1e-4)
+            else:
+                assert not bool(item["waypoints_valid"][k - 1])
+                assert torch.equal(item["waypoints"][k - 1], item["waypoints"][k - 2] if k > 1 else
+                                   torch.zeros(2))  # the last known position is held
+        assert int(item["episode"]) == 0 and int(item["route_id"]) == int(item["vehicle"])
+        assert ds.scenario_names[int(item["scenario"])] == cfg.scenarios[0]
+    assert seen == {(a, t) for t, s in enumerate(steps) for a in s}
+    # one label by hand: vehicle_0 at t = 3, waypoint k = 4 is its world position at t = 7 seen from t = 3
+    j = next(i for i in range(len(ds)) if int(ds[i]["vehicle"]) == 0 and int(ds[i]["step"]) == 3)
+    x, y, h = steps[3]["vehicle_0"][1]
+    wx, wy, _ = steps[7]["vehicle_0"][1]
+    by_hand = world_to_frame(np.array([wx, wy]), (x, y, h))
+    np.testing.assert_allclose(ds[j]["waypoints"][3].numpy(), by_hand, atol=1e-4)
+    # the RSU history is zeros before step 0 while the ego history repeats the first frame
+    first = ds[next(i for i in range(len(ds)) if int(ds[i]["step"]) == 0)]
+    assert all(torch.equal(first["bev"][k], first["bev"][-1]) for k in range(S.T_HIST))
+    assert int(first["rsu_bev"][:-1].abs().sum()) == 0
+    # route status as the env scored it
+    meta = json.loads((episode_dir(tmp_path, 0) / "episode.json").read_text())
+    assert [r["status"] for r in meta["routes"]] == [statuses[f"vehicle_{j}"] for j in range(2)]
+    td = TensorDict.load_memmap(episode_dir(tmp_path, 0) / EPISODE_DATA)
+    assert td["routes", "status"].tolist() == [STATUS[statuses[f"vehicle_{j}"]] for j in range(2)]
+
+
+def test_episode_spec_is_a_function_of_seed_and_index():
+    cfg = small_config(latency_ms=[0, 200, 400, 600], packet_loss=[0.1, 0.5], pose_noise=[0.0, 0.6], episodes=8)
+    specs = [episode_spec(cfg, i) for i in range(8)]
+    assert [s.env_seed for s in specs] == [episode_spec(cfg, i).env_seed for i in range(8)]
+    assert len({s.env_seed for s in specs}) == 8
+    assert [s.scenario for s in specs] == [cfg.scenarios[i % 2] for i in range(8)]
+    for s in specs:
+        assert s.channel.latency_ms in cfg.latency_ms
+        assert 0.1 <= s.channel.packet_loss <= 0.5 and 0.0 <= s.channel.pose_noise <= 0.6
+        assert s.env.scenario == s.scenario and s.env.n_vehicles == 2
+    assert len({s.channel.packet_loss for s in specs}) == 8
+    other = small_config(seed=6)
+    assert episode_spec(other, 0).env_seed != specs[0].env_seed
+
+
+def test_manifest_records_config_seeds_versions_and_throughput(tmp_path):
+    cfg = load_config(CollectConfig, "collect", "smoke")
+    summary = collect(cfg, out=tmp_path)
+    manifest = load_manifest(tmp_path)
+    assert set(manifest["versions"]) >= {"d2p_rl", "torch", "tensordict", "highway-env"}
+    assert manifest["config"]["episodes"] == cfg.episodes and manifest["seeds"]["seed"] == cfg.seed
+    assert [e["index"] for e in manifest["episodes"]] == list(range(cfg.episodes))
+    assert [e["env_seed"] for e in manifest["episodes"]] == [episode_spec(cfg, i).env_seed for i in range(2)]
+    stats = manifest["stats"]
+    assert stats["samples"] == summary["samples"] == len(ExpertDataset(tmp_path, exclude_status=(), min_future=0))
+    assert summary["samples_per_s"] > 0 and stats["samples_per_s"] > 0
+    assert summary["bytes_per_sample"] == stats["bytes_per_sample"]
+    raster_bytes = len(S.EGO_CHANNELS) * S.EGO_GRID.height * S.EGO_GRID.width \
+        + len(S.RSU_CHANNELS) * S.RSU_GRID.height * S.RSU_GRID.width
+    assert raster_bytes < stats["bytes_per_sample"] < raster_bytes + 1024
+    assert json.loads((tmp_path / "summary.json").read_text())["samples"] == summary["samples"]
+    assert (tmp_path / "config.yaml").is_file()
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0].startswith("episode,scenario,latency_ms") and len(lines) == 1 + cfg.episodes
+
+
+def test_resume_after_interruption_equals_one_run(tmp_path, monkeypatch):
+    cfg = small_config(episodes=4)
+    collect(cfg, out=tmp_path / "whole")
+
+    real = collect_module.rollout_episode
+
+    def crash_at_2(cfg, index):
+        if index == 2:
+            raise KeyboardInterrupt("simulated kill")
+        return real(cfg, index)
+
+    monkeypatch.setattr(collect_module, "rollout_episode", crash_at_2)
+    with pytest.raises(KeyboardInterrupt):
+        collect(cfg, out=tmp_path / "resumed")
+    monkeypatch.setattr(collect_module, "rollout_episode", real)
+    assert [i for i, _ in discover_episodes(tmp_path / "resumed")] == [0, 1]
+    assert len(ExpertDataset(tmp_path / "resumed")) > 0  # the killed run's dataset loads
+    summary = collect(cfg, out=tmp_path / "resumed", resume=True)
+    assert summary["new_episodes"] == 2 and summary["episodes"] == 4
+    assert_same_dataset(tmp_path / "whole", tmp_path / "resumed")
+    # extending a finished dataset: episodes=3 then episodes=4
+    collect(small_config(episodes=3), out=tmp_path / "extended")
+    collect(cfg, out=tmp_path / "extended", resume=True)
+    assert_same_dataset(tmp_path / "whole", tmp_path / "extended")
+    assert [e["index"] for e in load_manifest(tmp_path / "extended")["episodes"]] == [0, 1, 2, 3]
+    # nothing left to do
+    assert collect(cfg, out=tmp_path / "extended", resume=True)["new_episodes"] == 0
+
+
+def test_partial_episode_is_ignored_and_redone(tmp_path):
+    cfg = small_config(episodes=2)
+    collect(cfg, out=tmp_path / "ref")
+    root = tmp_path / "run"
+    collect(cfg, out=root)
+    n_full = len(ExpertDataset(root, exclude_status=(), min_future=0))
+    # as if the run had been killed while writing episode 1: a temporary directory, part of the files
+    partial = root / "episodes" / ".000001.tmp-12345"
+    episode_dir(root, 1).rename(partial)
+    next(partial.rglob("*.memmap")).unlink()
+    (partial / "episode.json").unlink()
+    ds = ExpertDataset(root, exclude_status=(), min_future=0)
+    assert ds.episode_indices == [0] and 0 < len(ds) < n_full
+    collect(cfg, out=root, resume=True)
+    assert not partial.exists()
+    assert [i for i, _ in discover_episodes(root)] == [0, 1]
+    assert_same_dataset(tmp_path / "ref", root)
+
+
+def test_existing_dataset_needs_resume_and_the_same_config(tmp_path):
+    cfg = small_config()
+    collect(cfg, out=tmp_path)
+    with pytest.raises(ConfigError, match="--resume"):
+        collect(cfg, out=tmp_path)
+    with pytest.raises(ConfigError, match="pose_noise"):
+        collect(small_config(pose_noise=[0.0, 0.4]), out=tmp_path, resume=True)
+    with pytest.raises(ConfigError, match="env.n_vehicles"):
+        collect(small_config(env={"n_vehicles": 3, "duration": 3.0}), out=tmp_path, resume=True)
+
+
+def test_resume_on_an_empty_directory_starts_fresh(tmp_path):
+    summary = collect(small_config(), out=tmp_path / "new", resume=True)
+    assert summary["new_episodes"] == 1
+
+
+@pytest.mark.parametrize("override, field", [
+    ({"episodes": 0}, "episodes"),
+    ({"seed": -1}, "seed"),
+    ({"scenarios": []}, "scenarios"),
+    ({"scenarios": ["occluded_crossing", "nowhere"]}, "scenarios[1]"),
+    ({"latency_ms": [0, 100]}, "latency_ms[1]"),
+    ({"latency_ms": [1200]}, "latency_ms[0]"),
+    ({"latency_ms": []}, "latency_ms"),
+    ({"packet_loss": [0.5, 0.2]}, "packet_loss[1]"),
+    ({"packet_loss": [0.0, 1.5]}, "packet_loss[1]"),
+    ({"packet_loss": [0.1]}, "packet_loss"),
+    ({"pose_noise": [-0.1, 0.2]}, "pose_noise[0]"),
+    ({"comm_range": -5.0}, "comm_range"),
+    ({"policy": "telepathy"}, "policy"),
+    ({"env": {"n_vehicles": 9}}, "env.n_vehicles"),
+    ({"latency_ms": ["fast"]}, "latency_ms"),
+    ({"bogus": 1}, "bogus"),
+])
+def test_bad_config_values_name_the_field(override, field):
+    with pytest.raises(ConfigError) as err:
+        merge_config(CollectConfig, override, origin="test")
+    assert field in str(err.value)
+
+
+def test_shipped_configs_load():
+    default = load_config(CollectConfig, "collect", "default")
+    smoke = load_config(CollectConfig, "collect", "smoke")
+    assert default.policy == smoke.policy == "expert"
+    assert smoke.episodes <= 3 and smoke.env.duration <= 5
+    assert default.episodes > smoke.episodes
+
+
+def test_killed_run_leaves_no_directory_that_the_loader_would_take(tmp_path):
+    cfg = small_config()
+    collect(cfg, out=tmp_path)
+    shutil.copytree(episode_dir(tmp_path, 0), tmp_path / "episodes" / ".000000.tmp-1")
+    shutil.copytree(episode_dir(tmp_path, 0), tmp_path / "episodes" / "000001-partial")
+    assert [i for i, _ in discover_episodes(tmp_path)] == [0]

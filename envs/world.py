@@ -92,6 +92,12 @@ class VulnerableRoadUser(Vehicle):
     def act(self, action: dict | str | None = None) -> None:
         """VRUs follow their path; they take no actions."""
 
+    def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
+        """Positions and headings along the own path at constant speed (what the regulation asks for);
+        closed form, instead of highway-env's deep copy of the whole road."""
+        poses = [self._pose_at(min(self.s + self.speed * t, self.path_length)) for t in times]
+        return [p for p, _ in poses], [h for _, h in poses]
+
     def _blocked(self, lookahead: float) -> bool:
         """A vehicle body stands on the path just ahead: the VRU waits rather than walk into it."""
         ahead, _ = self._pose_at(min(self.s + lookahead, self.path_length))

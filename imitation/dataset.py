@@ -229,6 +229,19 @@ class ExpertDataset(Dataset):
         item["step"] = self._step[i].clone()
         return item
 
+    def column(self, key: str, indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+        """A per-frame field (e.g. ``curvature``) of the given samples (all when None), without reading
+        any raster: what K-means fitting and statistics need."""
+        idx = np.arange(len(self)) if indices is None else np.asarray(indices, dtype=np.int64)
+        pos, row = self._pos.numpy()[idx], self._row.numpy()[idx]
+        out = [None] * len(idx)
+        for k in np.unique(pos):
+            sel = np.nonzero(pos == k)[0]
+            values = self._episode(int(k))[key][torch.from_numpy(row[sel])].numpy()
+            for j, v in zip(sel, values):
+                out[j] = v
+        return np.stack(out) if out else np.zeros((0,))
+
     def routes(self) -> list[dict]:
         """Every route of the loaded episodes (filtered or not): episode, vehicle, route_id, status, ds, rc, is."""
         out = []

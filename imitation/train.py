@@ -390,7 +390,7 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
         centres, scale = ckpt["kmeans_centres"], ckpt["kmeans_scale"]
         start_step, start_epoch, stage, best_ade = ckpt["step"], ckpt["epoch"], ckpt["stage"], ckpt["best_ade"]
     else:
-        feats = dataset_curvature(dataset, train_idx)
+        feats = dataset.column("curvature", train_idx).astype(np.float64)
         c, s = fit_maneuver_clusters(feats, cfg.loss.n_clusters, cfg.seed)
         centres, scale = torch.from_numpy(c), torch.from_numpy(s)
     for name in ("ego_tokenizer", "road_tokenizer"):
@@ -506,17 +506,6 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     if dist.is_initialized():
         dist.barrier()
     return summary
-
-
-def dataset_curvature(dataset: ExpertDataset, indices: np.ndarray) -> np.ndarray:
-    """Curvature features of the given samples, read without touching the rasters."""
-    out = np.empty((len(indices), 0), np.float32)
-    rows = []
-    for k in range(len(dataset.episode_paths)):
-        rows.append(dataset._episode(k)["frames", "curvature"].numpy())
-    pos, row = dataset._pos.numpy()[indices], dataset._row.numpy()[indices]
-    out = np.stack([rows[p][r] for p, r in zip(pos, row)]) if len(indices) else out
-    return out.astype(np.float64)
 
 
 def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step, log,

@@ -150,3 +150,17 @@ def test_curvature_feature_of_a_left_arc_and_a_straight_line():
     standing = np.tile([[3.0, 4.0, 0.5]], (n, 1))
     _, _, curv = future_labels(standing)
     np.testing.assert_allclose(curv[0], 0.0, atol=1e-6)
+
+
+def test_column_reads_per_frame_fields_without_rasters(tmp_path):
+    from d2p_rl.config import load_config
+    from d2p_rl.imitation.collect import CollectConfig, collect
+    from d2p_rl.imitation.dataset import ExpertDataset
+
+    collect(load_config(CollectConfig, "collect", "smoke"), out=tmp_path)
+    ds = ExpertDataset(tmp_path)
+    idx = [len(ds) - 1, 0, 3]
+    col = ds.column("curvature", idx)
+    assert col.shape == (3, 4)
+    for j, i in enumerate(idx):
+        assert (col[j] == ds[i]["curvature"].numpy()).all()

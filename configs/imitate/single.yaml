@@ -1,0 +1,19 @@
+# The single-agent baseline (no road stream), trained exactly like configs/imitate/default.yaml.
+model: [default, single]
+data: default
+epochs: 4
+batch_size: 64
+val_fraction: 0.1
+val_batches: 40
+log_every: 20
+checkpoint_every: 200
+optim:
+  lr: 1.0e-3
+  warmup_steps: 100
+loss:
+  lambda_router: 0.03
+  router_anneal_steps: 1000
+  lambda_moe: 0.01
+eval_config: default
+eval_benchmark: default
+eval_workers: 2

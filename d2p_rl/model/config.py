@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from omegaconf import OmegaConf
 
@@ -313,7 +314,8 @@ class PlannerConfig:
 
 def load_planner_config(*names: str, overrides: Sequence[str] = ()) -> PlannerConfig:
     """Merge named YAMLs (``configs/model/<name>.yaml`` or paths) in order onto the dataclass defaults,
-    then ``key=value`` ``overrides``; ``"tiny+no_moe"`` is shorthand for ``("tiny", "no_moe")``.
+    then ``key=value`` ``overrides``; ``"tiny+no_moe"`` is shorthand for ``("tiny", "no_moe")``, and a
+    composition is named after its parts (``name = "tiny+no_moe"``).
 
     Uses the project's loader (``d2p_rl.config``): unknown keys, wrong types and failed ``__post_init__``
     checks raise ``ConfigError`` (a ``ValueError``) naming the key and what is allowed.
@@ -325,4 +327,6 @@ def load_planner_config(*names: str, overrides: Sequence[str] = ()) -> PlannerCo
         path = resolve_config_path("model", part)
         paths.append(str(path))
         data = OmegaConf.merge(data, OmegaConf.load(path) or {})
+    if len(parts) > 1:  # a composition records what it was composed of
+        data = OmegaConf.merge(data, {"name": "+".join(Path(p).stem for p in parts)})
     return merge_config(PlannerConfig, data, overrides, origin=" + ".join(paths) or "PlannerConfig")

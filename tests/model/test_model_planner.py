@@ -27,6 +27,8 @@ def test_every_named_yaml_loads_and_names_itself():
     for name in names:
         cfg = load_planner_config(name)
         assert isinstance(cfg, PlannerConfig) and cfg.name == name
+    assert load_planner_config("default") == PlannerConfig()  # default.yaml spells out the dataclass defaults
+    assert load_planner_config("tiny+no_moe").name == "tiny+no_moe"
     assert load_planner_config("paper").d_model == 256
     assert load_planner_config("paper").road_motion.out_channels == 256
 

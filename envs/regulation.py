@@ -31,13 +31,20 @@ costs of the step loop that a road can remove without touching vehicles or lanes
 skips the objects that lie outside a bounding circle of every searched lane. Both call the stock code,
 in the stock order, for everything else.
 
+The road network gets it too: every vehicle looks up its closest lane at every simulation tick
+(``on_state_update``), which stock does by evaluating ``distance_with_heading`` on every lane in Python.
+:class:`FastRoadNetwork` estimates those distances from closed-form lane parameters, evaluates with the
+stock code only the lanes that rounding could make the minimum, and returns the stock index.
+
 Usage: construct ``FastRegulatedRoad`` wherever an env constructs ``RegulatedRoad`` (same arguments), or
-convert an existing road in place with :func:`make_fast`.
+convert an existing road in place with :func:`make_fast`; either converts a plain ``RoadNetwork`` it is
+given in place (:func:`make_fast_network`).
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -49,7 +56,7 @@ from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-__all__ = ["FastRegulatedRoad", "make_fast"]
+__all__ = ["FastRegulatedRoad", "FastRoadNetwork", "make_fast", "make_fast_network"]
 
 # Prediction strategies.
 _ROUTE, _BICYCLE, _FALLBACK = 0, 1, 2
@@ -310,11 +317,289 @@ def _predict_bicycles(vehicles: Sequence[Vehicle], times: np.ndarray) -> tuple[n
     return positions, headings
 
 
+# --- closest lane ------------------------------------------------------------------------------------------
+
+# Lane kinds of the closest-lane table: closed form (straight, circular) or always the lane's own code.
+_STRAIGHT, _CIRCULAR, _STOCK_LANE = 0, 1, 2
+# Lane methods that AbstractLane.distance_with_heading runs; a lane instance that replaces one of them is
+# always evaluated by its own code.
+_DISTANCE_METHODS = ("distance_with_heading", "distance", "local_coordinates", "heading_at", "local_angle")
+# Queries with a coordinate or heading beyond this are answered by the stock code (no overflow analysis).
+_MAX_QUERY_MAGNITUDE = 1e12
+_TAU = 2 * math.pi
+_HALF_PI = math.pi / 2
+
+
+def _real(x: object) -> float | None:
+    """``x`` as a finite float if it is a real scalar (not bool), else ``None``."""
+    if isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_)):
+        value = float(x)
+        if math.isfinite(value):
+            return value
+    return None
+
+
+def _real_pair(x: object) -> tuple[float, float] | None:
+    """``x`` as two finite floats if it is a real numpy vector of shape (2,), else ``None``."""
+    if not isinstance(x, np.ndarray) or x.shape != (2,) or x.dtype.kind not in "fiu":
+        return None
+    a, b = _real(x[0]), _real(x[1])
+    return None if a is None or b is None else (a, b)
+
+
+def _lane_record(lane: AbstractLane, rtol: float, atol: float) -> tuple[tuple, float]:
+    """The closed-form parameters of ``lane`` for :meth:`FastRoadNetwork._estimated_distances`.
+
+    :return: the record (kind first) and the magnitude of the lane's parameters, which scales the rounding
+        tolerance; ``(_STOCK_LANE,), 0`` for a lane that is not exactly a ``StraightLane``/``CircularLane``,
+        replaces a distance method on the instance, or has parameters that are not finite reals.
+    """
+    stock = (_STOCK_LANE,), 0.0
+    if not getattr(lane, "__dict__", {}).keys().isdisjoint(_DISTANCE_METHODS):
+        return stock
+    if type(lane) is StraightLane:
+        start, direction = _real_pair(lane.start), _real_pair(lane.direction)
+        lateral = _real_pair(lane.direction_lateral)
+        length, heading = _real(lane.length), _real(lane.heading)
+        if start is None or direction is None or lateral is None or length is None or heading is None:
+            return stock
+        record = (_STRAIGHT, *start, *direction, *lateral, length, heading)
+        return record, abs(start[0]) + abs(start[1]) + length + abs(heading) + 8
+    if type(lane) is CircularLane:
+        center = _real_pair(lane.center)
+        radius, phase = _real(lane.radius), _real(lane.start_phase)
+        direction, length = _real(lane.direction), _real(lane.length)
+        if center is None or radius is None or phase is None or direction is None or length is None or radius == 0:
+            return stock
+        # Near the branch cut of the wrapped polar angle (the ray from the centre opposite the start phase)
+        # the stock longitudinal coordinate jumps by a full turn: such queries use the lane's own code.
+        cut = math.pi - (rtol * (abs(phase) + 8) + atol)
+        record = (_CIRCULAR, *center, radius, phase, direction, length, direction * _HALF_PI, cut)
+        scale = abs(center[0]) + abs(center[1]) + length + abs(phase) + 8 + abs(radius) * (abs(phase) + 8)
+        return record, scale * max(1.0, abs(direction))
+    return stock
+
+
+class _LaneTable:
+    """Every lane of a network in stock iteration order, with its index and closed-form record."""
+
+    __slots__ = ("graph", "to_dicts", "edge_lists", "n_lanes", "indexes", "lanes", "records", "scale")
+
+    def __init__(self, graph: dict, rtol: float, atol: float) -> None:
+        self.graph = graph
+        self.to_dicts = list(graph.values())
+        self.edge_lists = [lanes for to_dict in self.to_dicts for lanes in to_dict.values()]
+        self.indexes: list[LaneIndex] = []
+        self.lanes: list[AbstractLane] = []
+        for _from, to_dict in graph.items():
+            for _to, lanes in to_dict.items():
+                for _id, lane in enumerate(lanes):
+                    self.indexes.append((_from, _to, _id))
+                    self.lanes.append(lane)
+        self.n_lanes = len(self.lanes)
+        records = [_lane_record(lane, rtol, atol) for lane in self.lanes]
+        self.records = [record for record, _ in records]
+        self.scale = max((scale for _, scale in records), default=0.0)
+
+    def matches(self, graph: dict) -> bool:
+        """Whether ``graph`` is still the graph, node dicts, edge count and lane counts this was built from."""
+        return (
+            graph is self.graph
+            and len(graph) == len(self.to_dicts)
+            and all(map(operator.is_, graph.values(), self.to_dicts))
+            and sum(map(len, self.to_dicts)) == len(self.edge_lists)
+            and sum(map(len, self.edge_lists)) == self.n_lanes
+        )
+
+
+class FastRoadNetwork(RoadNetwork):
+    """``RoadNetwork`` whose ``get_closest_lane_index`` is closed-form, with bit-identical results.
+
+    Stock evaluates ``lane.distance_with_heading(position, heading)`` (or ``distance`` when ``heading`` is
+    ``None``) for every lane in graph order and returns the first ``np.argmin``. This estimates every
+    straight and circular lane's distance with plain float arithmetic from parameters tabulated once, then
+
+    * keeps as candidates the lanes whose estimate is within twice a rounding tolerance of the smallest
+      (the tolerance, ``LANE_DISTANCE_RTOL`` times the magnitude of the query and lane parameters plus
+      ``LANE_DISTANCE_ATOL``, is millions of times the possible difference between an estimate and the
+      stock value, so no lane outside the candidates can be the stock minimum, not even a tied one);
+    * returns the only candidate, or else evaluates the candidates with the lanes' own
+      ``distance_with_heading`` and returns the first minimum in graph order, as ``np.argmin`` does.
+
+    Lanes of other classes (``SineLane``, ``PolyLane``, ...), lanes that replace a distance method, and
+    circular lanes queried next to the branch cut of their polar angle (where the stock longitudinal
+    coordinate jumps by a turn) are always evaluated by their own code and take part as exact values.
+    Queries the estimates do not cover (position not a real numpy 2-vector, heading not a real scalar,
+    anything not finite or beyond 1e12, a non-finite exact value) run the stock method.
+
+    Plain Python floats rather than numpy: for the 20 lanes of the intersection, numpy's per-call overhead
+    costs more than the arithmetic (roughly 10 us per query against 25 us vectorised and 90 us stock).
+
+    The lane table is built on first use and rebuilt when ``add_lane`` is called, the graph is replaced, or
+    a node, a node's edge dict, the number of edges or the number of lanes on an edge changes. A lane or an
+    edge's lane list replaced by another with the same counts, or lane geometry mutated after the first
+    query, needs :meth:`clear_lane_table`. Copies and pickles drop the table (rebuilt on first use).
+    """
+
+    LANE_DISTANCE_RTOL: float = 1e-9
+    """Relative rounding tolerance of the distance estimates (see the class docstring)."""
+    LANE_DISTANCE_ATOL: float = 1e-9
+    """Absolute rounding tolerance of the distance estimates [m]."""
+
+    _lane_table: _LaneTable | None = None
+
+    def add_lane(self, _from: str, _to: str, lane: AbstractLane) -> None:
+        """``RoadNetwork.add_lane``; also drops the lane table."""
+        self._lane_table = None
+        super().add_lane(_from, _to, lane)
+
+    def clear_lane_table(self) -> None:
+        """Drop the lane table, to be rebuilt from the current graph and lane geometry at the next query."""
+        self._lane_table = None
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_lane_table", None)
+        return state
+
+    def _table(self) -> _LaneTable:
+        table = self._lane_table
+        if table is None or not table.matches(self.graph):
+            table = self._lane_table = _LaneTable(self.graph, self.LANE_DISTANCE_RTOL, self.LANE_DISTANCE_ATOL)
+        return table
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        """The index of the lane closest to ``position`` (and ``heading``), exactly as stock computes it."""
+        table = self._table()
+        if type(position) is np.ndarray and position.shape == (2,) and position.dtype.kind in "fiu":
+            px, py = position.tolist()
+            px, py = float(px), float(py)
+        else:
+            px = py = math.nan
+        if heading is None:
+            h = None
+        elif isinstance(heading, (int, float, np.integer, np.floating)) and not isinstance(heading, (bool, np.bool_)):
+            h = float(heading)
+        else:
+            h = math.nan
+        # Comparisons with NaN are false: unsupported or non-finite queries go to the stock code.
+        if not (abs(px) <= _MAX_QUERY_MAGNITUDE and abs(py) <= _MAX_QUERY_MAGNITUDE) or not table.n_lanes:
+            return RoadNetwork.get_closest_lane_index(self, position, heading)
+        if h is not None and not abs(h) <= _MAX_QUERY_MAGNITUDE:
+            return RoadNetwork.get_closest_lane_index(self, position, heading)
+
+        estimates = self._estimated_distances(table, px, py, h)
+        tolerance = (
+            self.LANE_DISTANCE_RTOL * (abs(px) + abs(py) + (0.0 if h is None else abs(h)) + table.scale)
+            + self.LANE_DISTANCE_ATOL
+        )
+        exact: dict[int, float] = {}
+        if None in estimates:
+            # Lanes without an estimate are evaluated now; their values are exact.
+            bound = math.inf  # an upper bound of the stock minimum
+            for k, estimate in enumerate(estimates):
+                if estimate is None:
+                    value = table.lanes[k].distance_with_heading(position, heading)
+                    if _real(value) is None:
+                        return RoadNetwork.get_closest_lane_index(self, position, heading)
+                    exact[k] = value
+                    bound = min(bound, value)
+                else:
+                    bound = min(bound, estimate + tolerance)
+            candidates = [
+                k
+                for k, estimate in enumerate(estimates)
+                if (exact[k] <= bound if estimate is None else estimate - tolerance <= bound)
+            ]
+        else:
+            # A lane whose estimate exceeds the smallest by more than twice the tolerance is farther, in the
+            # stock values, than the lane with the smallest estimate.
+            threshold = min(estimates) + 2 * tolerance
+            candidates = [k for k, estimate in enumerate(estimates) if estimate <= threshold]
+        if len(candidates) == 1:
+            return table.indexes[candidates[0]]
+
+        # Near tie: the stock values of the candidates decide, first minimum in graph order (np.argmin).
+        best_k, best = -1, math.inf
+        for k in candidates:
+            value = exact[k] if k in exact else table.lanes[k].distance_with_heading(position, heading)
+            if _real(value) is None:
+                return RoadNetwork.get_closest_lane_index(self, position, heading)
+            if best_k < 0 or value < best:
+                best_k, best = k, value
+        return table.indexes[best_k]
+
+    @staticmethod
+    def _estimated_distances(table: _LaneTable, px: float, py: float, h: float | None) -> list[float | None]:
+        """Every lane's ``distance_with_heading((px, py), h)`` up to rounding, ``None`` where not estimated.
+
+        The same formulas as ``StraightLane``/``CircularLane.local_coordinates``, ``heading_at`` and
+        ``AbstractLane.distance_with_heading`` (heading weight 1), in plain floats.
+        """
+        pi, tau = math.pi, _TAU
+        atan2, hypot = math.atan2, math.hypot
+        estimates: list[float | None] = []
+        append = estimates.append
+        for record in table.records:
+            kind = record[0]
+            if kind == _STRAIGHT:
+                _, sx, sy, cx, cy, lx, ly, length, lane_heading = record
+                dx, dy = px - sx, py - sy
+                s = dx * cx + dy * cy
+                d = abs(dx * lx + dy * ly)
+            elif kind == _CIRCULAR:
+                _, ox, oy, radius, phase, direction, length, quarter, cut = record
+                dx, dy = px - ox, py - oy
+                wrapped = (atan2(dy, dx) - phase + pi) % tau - pi
+                if abs(wrapped) > cut:
+                    append(None)
+                    continue
+                s = direction * wrapped * radius
+                d = abs(direction * (radius - hypot(dx, dy)))
+                if h is not None:
+                    lane_heading = direction * s / radius + phase + quarter
+            else:
+                append(None)
+                continue
+            if s > length:
+                d += s - length
+            elif s < 0.0:
+                d -= s
+            if h is not None:
+                d += abs((h - lane_heading + pi) % tau - pi)
+            append(d)
+        return estimates
+
+
+def make_fast_network(network: RoadNetwork) -> FastRoadNetwork:
+    """Turn ``network`` into a :class:`FastRoadNetwork` in place and return it.
+
+    In place, because lanes, vehicles and roads may hold the network: only its class changes (the lane
+    table is created on the first query). Only an exact ``RoadNetwork`` is converted: a subclass may
+    override methods this class would silently replace.
+
+    :param network: a ``RoadNetwork`` (or an already fast network, returned unchanged)
+    :return: the same object, now a ``FastRoadNetwork``
+    """
+    if isinstance(network, FastRoadNetwork):
+        return network
+    if type(network) is not RoadNetwork:
+        raise TypeError(
+            f"make_fast_network converts an exact RoadNetwork, got {type(network).__name__}; "
+            "construct FastRoadNetwork (or a subclass of it) instead"
+        )
+    network.__class__ = FastRoadNetwork
+    return network
+
+
 class FastRegulatedRoad(RegulatedRoad):
     """``RegulatedRoad`` whose ``enforce_road_rules`` is vectorised, with bit-identical outcomes.
 
     Same constructor as ``RegulatedRoad``; it adds no instance state, so an existing ``RegulatedRoad``
-    can also be converted in place (see :func:`make_fast`). Subclasses may change ``CONFLICT_HORIZON`` and
+    can also be converted in place (see :func:`make_fast`). A plain ``RoadNetwork`` passed to it (or held
+    by a road converted with :func:`make_fast`) is converted in place into a :class:`FastRoadNetwork`, so
+    that every vehicle's closest-lane lookup is fast too; other network classes are left as they are.
+    Subclasses may change ``CONFLICT_HORIZON`` and
     ``CONFLICT_STEP`` (the defaults of the stock ``is_conflict_possible``). A subclass that overrides
     ``is_conflict_possible`` itself gets the stock pairwise algorithm, so its override is honoured.
 
@@ -329,6 +614,19 @@ class FastRegulatedRoad(RegulatedRoad):
     """Prediction horizon of the conflict check [s] (stock ``is_conflict_possible`` default)."""
     CONFLICT_STEP: float = 0.25
     """Prediction time step of the conflict check [s] (stock ``is_conflict_possible`` default)."""
+
+    def __init__(
+        self,
+        network: RoadNetwork | None = None,
+        vehicles: list[Vehicle] | None = None,
+        obstacles: list[RoadObject] | None = None,
+        np_random: np.random.RandomState | None = None,
+        record_history: bool = False,
+        neighbour_vehicles_connected_lanes: bool = False,
+    ) -> None:
+        if type(network) is RoadNetwork:
+            make_fast_network(network)
+        super().__init__(network, vehicles, obstacles, np_random, record_history, neighbour_vehicles_connected_lanes)
 
     @classmethod
     def from_road(cls, road: RegulatedRoad) -> FastRegulatedRoad:
@@ -600,6 +898,7 @@ def make_fast(road: RegulatedRoad) -> FastRegulatedRoad:
     ``road``, the rng, the step counter driving the regulation frequency) stays the same, only its class
     changes, which is sound because ``FastRegulatedRoad`` adds no instance state. Only an exact
     ``RegulatedRoad`` is converted: a subclass may override methods this class would silently replace.
+    Its network, if a plain ``RoadNetwork``, is converted in place as well (see :func:`make_fast_network`).
 
     :param road: a ``RegulatedRoad`` (or an already fast road, returned unchanged)
     :return: the same object, now a ``FastRegulatedRoad``
@@ -612,4 +911,6 @@ def make_fast(road: RegulatedRoad) -> FastRegulatedRoad:
             "construct FastRegulatedRoad (or a subclass of it) instead"
         )
     road.__class__ = FastRegulatedRoad
+    if type(road.network) is RoadNetwork:
+        make_fast_network(road.network)
     return road

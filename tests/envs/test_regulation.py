@@ -8,6 +8,11 @@
 * Negative controls: the same comparison catches a shorter prediction horizon and a too-tight filter.
 * Direct checks on constructed scenes: who yields at a crossing, predictions vs the stock predictions,
   per-tick prediction counts of a fallback vehicle, neighbour queries, collisions, ``make_fast``.
+* Closest lane: ``FastRoadNetwork.get_closest_lane_index`` equals stock for ~5000 queries around the
+  intersection, far away, on lanes, exactly on lane ends and joints (exact ties), on the branch cuts of the
+  circular lanes, with and without heading; a network with zero tolerance and perturbed estimates fails it.
+  The fast side of the identity runs uses FastRoadNetwork, the stock side a plain RoadNetwork (asserted);
+  constructed scenes give every road its own copy of the (plain) intersection network.
 
 The env observes only ``time`` (AttributesObservation): the stock Kinematics observation is pandas-bound,
 costs more than the simulation itself and does not influence the dynamics under test.
@@ -15,9 +20,11 @@ costs more than the simulation itself and does not influence the dynamics under 
 
 from __future__ import annotations
 
+import copy
 import importlib
 import importlib.util
 import multiprocessing
+import pickle
 import sys
 import warnings
 from collections.abc import Callable
@@ -29,8 +36,9 @@ import gymnasium as gym
 import highway_env  # noqa: F401  (registers the envs)
 import numpy as np
 import pytest
+from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
-from highway_env.road.road import Road
+from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -59,7 +67,9 @@ def _load_regulation() -> ModuleType:
 
 regulation = _load_regulation()
 FastRegulatedRoad = regulation.FastRegulatedRoad
+FastRoadNetwork = regulation.FastRoadNetwork
 make_fast = regulation.make_fast
+make_fast_network = regulation.make_fast_network
 
 SEEDS = (0, 1, 2, 3, 4)
 STEPS = 200
@@ -149,6 +159,7 @@ def _simulate(variant: str, seed: int, steps: int, stop: Callable[[int, np.ndarr
     ``stop(step, snapshot)`` may end the run early.
     """
     env = _make_env(variant)
+    expected_network = RoadNetwork if variant == "stock" else FastRoadNetwork
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, size=(steps, CONFIG["controlled_vehicles"], 2)).astype(np.float32)
     actions[..., 1] *= 0.1  # gentle steering keeps the egos in the intersection for a while
@@ -159,6 +170,7 @@ def _simulate(variant: str, seed: int, steps: int, stop: Callable[[int, np.ndarr
         for k in range(steps):
             _, _, terminated, truncated, _ = env.step(tuple(actions[k]))
             snapshots.append(_snapshot(env))
+            assert type(env.unwrapped.road.network) is expected_network
             if stop is not None and stop(k, snapshots[-1]):
                 break
             if all(terminated) or truncated:
@@ -234,6 +246,14 @@ def network():
     return env.unwrapped.road.network
 
 
+def _road(road_class, network, **kwargs):
+    """A road of ``road_class`` on its own copy of ``network`` (fast roads convert theirs in place)."""
+    road = road_class(network=copy.deepcopy(network), np_random=np.random.default_rng(0), **kwargs)
+    expected = FastRoadNetwork if issubclass(road_class, FastRegulatedRoad) else RoadNetwork
+    assert type(road.network) is expected and type(network) is RoadNetwork
+    return road
+
+
 def _on_lane(cls, road, lane_index, longitudinal, speed, destination=None, **kwargs):
     lane = road.network.get_lane(lane_index)
     vehicle = cls(road, lane.position(longitudinal, 0), lane.heading_at(longitudinal), speed, **kwargs)
@@ -257,7 +277,7 @@ def _yield_state(road: Road) -> list[tuple]:
 
 def _crossing_scene(road_class, network, first: type, second: type, first_lane: str = "o0"):
     """A vehicle on ``first_lane`` going straight, and one from the west going straight, meeting mid-way."""
-    road = road_class(network=network, np_random=np.random.default_rng(0))
+    road = _road(road_class, network)
     approach = int(first_lane[1])
     a = _on_lane(first, road, (first_lane, f"ir{approach}", 0), 90.0, 8.0, destination=f"o{(approach + 2) % 4}")
     b = _on_lane(second, road, ("o1", "ir1", 0), 90.0, 8.0, destination="o3")
@@ -290,7 +310,7 @@ def test_same_vehicle_yields_at_a_crossing(network, first, second, first_lane, e
 def test_rear_vehicle_yields_on_equal_priority(network):
     outcomes = []
     for road_class in (RegulatedRoad, FastRegulatedRoad):
-        road = road_class(network=network, np_random=np.random.default_rng(0))
+        road = _road(road_class, network)
         rear = _on_lane(IDMVehicle, road, ("o1", "ir1", 0), 80.0, 8.0, destination="o3")
         front = _on_lane(IDMVehicle, road, ("o1", "ir1", 0), 84.0, 8.0, destination="o3")
         road.enforce_road_rules()
@@ -306,7 +326,7 @@ def _stock_prediction(vehicle: Vehicle) -> tuple[np.ndarray, np.ndarray]:
 
 def test_predictions_are_bit_identical_to_stock(network):
     """Closed-form predictions of every kind equal the stock ``predict_trajectory_constant_speed``."""
-    road = FastRegulatedRoad(network=network, np_random=np.random.default_rng(0))
+    road = _road(FastRegulatedRoad, network)
     vehicles = [
         _on_lane(IDMVehicle, road, ("o0", "ir0", 0), 80.0, 8.0, destination="o2"),  # straight through
         _on_lane(IDMVehicle, road, ("o1", "ir1", 0), 95.0, 9.0, destination="o0"),  # right turn (arc)
@@ -384,7 +404,7 @@ def test_overridden_conflict_check_is_honoured(network):
         def is_conflict_possible(v1, v2, horizon=3, step=0.25):
             return True
 
-    road = AlwaysConflicting(network=network, np_random=np.random.default_rng(0))
+    road = _road(AlwaysConflicting, network)
     far = _on_lane(IDMVehicle, road, ("o0", "ir0", 0), 5.0, 8.0, destination="o2")
     _on_lane(IDMVehicle, road, ("o1", "ir1", 0), 90.0, 8.0, destination="o3")
     road.enforce_road_rules()
@@ -419,7 +439,7 @@ def test_neighbour_vehicles_match_stock(connected_lanes):
 
 
 def _collision_scene(road_class, network):
-    road = road_class(network=network, np_random=np.random.default_rng(0))
+    road = _road(road_class, network)
     lane = ("o0", "ir0", 0)
     _on_lane(IDMVehicle, road, lane, 50.0, 8.0, destination="o2")
     _on_lane(Vehicle, road, lane, 53.0, 2.0)  # overlaps the one behind
@@ -448,20 +468,254 @@ def test_collisions_match_stock(network):
 
 
 def test_make_fast_converts_in_place(network):
-    road = RegulatedRoad(network=network, np_random=np.random.default_rng(0))
+    road = _road(RegulatedRoad, network)
     vehicle = _on_lane(IDMVehicle, road, ("o0", "ir0", 0), 50.0, 8.0, destination="o2")
     road.steps = 5
     attributes = dict(vars(road))
+    lane_network = road.network
     fast = make_fast(road)
     assert fast is road and type(road) is FastRegulatedRoad and vehicle.road is road
     assert vars(road) == attributes  # no instance state added or changed
+    assert road.network is lane_network and type(lane_network) is FastRoadNetwork  # converted in place
     assert make_fast(fast) is fast
 
     class CustomRoad(RegulatedRoad):
         pass
 
     with pytest.raises(TypeError):
-        make_fast(CustomRoad(network=network))
+        make_fast(CustomRoad(network=copy.deepcopy(network)))
 
-    rebuilt = FastRegulatedRoad.from_road(RegulatedRoad(network=network, vehicles=[vehicle]))
+    rebuilt = FastRegulatedRoad.from_road(RegulatedRoad(network=copy.deepcopy(network), vehicles=[vehicle]))
     assert isinstance(rebuilt, FastRegulatedRoad) and rebuilt.vehicles == [vehicle]
+    assert type(rebuilt.network) is FastRoadNetwork
+
+
+# --- closest lane ------------------------------------------------------------------------------------------
+
+
+def _lanes(network: RoadNetwork) -> list:
+    return [lane for to_dict in network.graph.values() for lanes in to_dict.values() for lane in lanes]
+
+
+@pytest.fixture(scope="module")
+def lane_queries(network) -> list[tuple[np.ndarray, object]]:
+    """About 5000 (position, heading) queries; a quarter of them without heading.
+
+    Uniform around the intersection and far away; on and beside every lane; exactly on every lane's ends
+    (where consecutive lanes tie exactly); on the branch cut of every circular lane's polar angle and at
+    its centre; with float32/int positions and numpy/int headings.
+    """
+    rng = np.random.default_rng(7)
+    lanes = _lanes(network)
+    positions: list[np.ndarray] = []
+    headings: list[object] = []
+
+    def add(position, heading_options):
+        for heading in heading_options:
+            positions.append(np.asarray(position))
+            headings.append(heading)
+
+    for p in rng.uniform(-40, 40, size=(2100, 2)):
+        add(p, [float(rng.uniform(-4, 4)) if rng.random() < 0.75 else None])
+    for p in rng.uniform(-1e4, 1e4, size=(250, 2)):
+        add(p, [float(rng.uniform(-10, 10)) if rng.random() < 0.75 else None])
+    for p in rng.uniform(-1e9, 1e9, size=(20, 2)):
+        add(p, [float(rng.uniform(-1e3, 1e3)), None])
+    for _ in range(1400):
+        lane = lanes[rng.integers(len(lanes))]
+        s = rng.uniform(-6, lane.length + 6)
+        lateral = 0.0 if rng.random() < 0.3 else rng.uniform(-3, 3)
+        noise = rng.choice([0.0, rng.normal(0, 0.3), np.pi, -np.pi, 2 * np.pi])
+        add(lane.position(s, lateral), [float(lane.heading_at(s) + noise) if rng.random() < 0.75 else None])
+    for lane in lanes:
+        for s in (0.0, lane.length, lane.length / 2):
+            h = lane.heading_at(s)
+            options = [h, h + np.pi, h - 2 * np.pi, h + 0.1, None]
+            add(lane.position(s, 0.0), options)
+            add(lane.position(s, 1.0), options)
+        if isinstance(lane, StraightLane):  # the exact end points, shared by the lanes that join there
+            for point in (lane.start, lane.end):
+                add(point.copy(), [lane.heading, lane.heading + np.pi / 2, None])
+        if isinstance(lane, CircularLane):
+            cut = lane.start_phase + np.pi
+            for rho in (0.0, lane.radius / 2, lane.radius, 2 * lane.radius):
+                point = lane.center + rho * np.array([np.cos(cut), np.sin(cut)])
+                add(point, [float(rng.uniform(-4, 4)), lane.heading_at(0.0), None])
+    for p in rng.uniform(-30, 30, size=(150, 2)):  # other scalar types
+        add(p.astype(np.float32), [np.float32(rng.uniform(-4, 4))])
+        add(np.round(p).astype(np.int64), [int(rng.integers(-3, 4))])
+        add(p, [np.float64(rng.uniform(-4, 4))])
+    return list(zip(positions, headings))
+
+
+def _fast_copy(network: RoadNetwork, network_class: type = FastRoadNetwork) -> RoadNetwork:
+    fast = make_fast_network(copy.deepcopy(network))
+    fast.__class__ = network_class
+    return fast
+
+
+def _closest_lane_mismatches(fast: RoadNetwork, stock: RoadNetwork, queries) -> int:
+    return sum(
+        fast.get_closest_lane_index(position, heading) != RoadNetwork.get_closest_lane_index(stock, position, heading)
+        for position, heading in queries
+    )
+
+
+def test_closest_lane_matches_stock(network, lane_queries):
+    fast = _fast_copy(network)
+    assert type(fast) is FastRoadNetwork and len(lane_queries) > 4800
+    assert _closest_lane_mismatches(fast, network, lane_queries) == 0
+
+    # The queries exercise what matters: exact and near ties, the branch cuts, both heading modes.
+    lanes, table = _lanes(network), fast._table()
+    exact_ties = near_ties = branch_cuts = 0
+    for position, heading in lane_queries:
+        px, py = (float(c) for c in position)
+        h = None if heading is None else float(heading)
+        estimates = fast._estimated_distances(table, px, py, h)
+        branch_cuts += None in estimates
+        if abs(px) < 200 and abs(py) < 200:
+            distances = np.sort([lane.distance_with_heading(position, heading) for lane in lanes])
+            exact_ties += bool(distances[0] == distances[1])
+            near_ties += bool(0 < distances[1] - distances[0] < 1e-9)
+    assert exact_ties >= 50 and near_ties >= 20 and branch_cuts >= 50
+    assert sum(heading is None for _, heading in lane_queries) > 1000
+
+
+def _perturbed(estimates: list) -> list:
+    """Each estimate changed by a few parts in 1e12, differently for neighbouring lanes."""
+    return [None if e is None else e * (1 + 1e-12 * ((7 * k) % 5 - 2)) + 1e-13 * ((3 * k) % 4 - 1.5)
+            for k, e in enumerate(estimates)]
+
+
+class PerturbedNetwork(FastRoadNetwork):
+    """Estimates off by far more than rounding, far less than the tolerance: must still match stock."""
+
+    def _estimated_distances(self, table, px, py, h):
+        return _perturbed(FastRoadNetwork._estimated_distances(table, px, py, h))
+
+
+class NoToleranceNetwork(PerturbedNetwork):
+    """Negative control: the same estimates, trusted exactly (no tolerance)."""
+
+    LANE_DISTANCE_RTOL = 0.0
+    LANE_DISTANCE_ATOL = 0.0
+
+
+def test_closest_lane_tolerance_absorbs_estimate_errors(network, lane_queries):
+    assert _closest_lane_mismatches(_fast_copy(network, PerturbedNetwork), network, lane_queries) == 0
+
+
+def test_closest_lane_comparison_detects_zero_tolerance(network, lane_queries):
+    assert _closest_lane_mismatches(_fast_copy(network, NoToleranceNetwork), network, lane_queries) > 10
+
+
+class _ShiftedLane(StraightLane):
+    """An unknown lane class: a straight lane whose distance is offset (evaluated by its own code)."""
+
+    def distance_with_heading(self, position, heading, heading_weight=1.0):
+        return super().distance_with_heading(position, heading, heading_weight) - 0.5
+
+
+def test_closest_lane_other_lane_kinds_and_unsupported_queries_match_stock(network):
+    fast = _fast_copy(network)
+    fast.add_lane("s0", "s1", SineLane([-30.0, -30.0], [30.0, 30.0], amplitude=2.0, pulsation=0.3, phase=0.0))
+    fast.add_lane("s1", "s2", _ShiftedLane([-30.0, 30.0], [30.0, -30.0]))
+    replaced = StraightLane([0.0, -20.0], [0.0, 20.0])
+    replaced.distance_with_heading = (  # instance override
+        lambda position, heading, heading_weight=1.0: StraightLane.distance_with_heading(
+            replaced, position, heading, heading_weight
+        )
+        + 2.0
+    )
+    fast.add_lane("s2", "s3", replaced)
+    stock = copy.deepcopy(fast)
+    stock.__class__ = RoadNetwork
+    kinds = [record[0] for record in fast._table().records]
+    assert kinds[-3:] == [regulation._STOCK_LANE] * 3 and kinds.count(regulation._STOCK_LANE) == 3
+    rng = np.random.default_rng(3)
+    queries = [(p, float(rng.uniform(-4, 4)) if rng.random() < 0.7 else None) for p in rng.uniform(-35, 35, (400, 2))]
+    answers = {RoadNetwork.get_closest_lane_index(stock, p, h)[0] for p, h in queries}
+    assert {"s0", "s1", "s2"} <= answers  # the stock-evaluated lanes do win queries
+    assert _closest_lane_mismatches(fast, stock, queries) == 0
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # Queries the estimates do not cover run the stock code, with the stock outcome.
+        odd = [
+            ([3.0, 40.0], 0.5),
+            (np.array([3.0, 40.0, 1.0])[:2], np.array(0.5)),
+            (np.array([np.nan, 1.0]), 0.0),
+            (np.array([np.inf, 1.0]), None),
+            (np.array([3.0, 40.0]), np.inf),
+            (np.array([3.0, 40.0]), np.nan),
+            (np.array([3.0, 40.0]), True),
+            (np.array([1e13, 0.0]), 0.0),
+            (np.array([3.0, 40.0]), 1e13),
+        ]
+        assert _closest_lane_mismatches(fast, stock, odd) == 0
+        # A lane whose stock distance is NaN with a heading (zero radius): stock's argmin returns it.
+        for net in (fast, stock):
+            net.add_lane("s3", "s4", CircularLane([5.0, 5.0], 0.0, 0.0, 1.0))
+        assert fast.get_closest_lane_index(np.array([3.0, 40.0]), 0.5) == ("s3", "s4", 0)
+        assert _closest_lane_mismatches(fast, stock, queries[:100]) == 0
+
+
+def test_closest_lane_table_follows_the_graph(network):
+    fast = _fast_copy(network)
+    stock = copy.deepcopy(network)
+    table = fast._table()
+    assert fast._table() is table  # reused while the graph is unchanged
+
+    def check(change, position, heading, expected):
+        """After ``change`` on both networks, stock (no longer its old answer) and fast answer ``expected``."""
+        position = np.asarray(position, dtype=np.float64)
+        before = stock.get_closest_lane_index(position, heading)
+        for net in (fast, stock):
+            change(net)
+        assert before != expected == stock.get_closest_lane_index(position, heading)
+        assert fast.get_closest_lane_index(position, heading) == expected
+
+    check(lambda n: n.add_lane("far0", "far1", StraightLane([490.0, 500.0], [510.0, 500.0])),
+          [500.0, 500.0], 0.0, ("far0", "far1", 0))
+    check(lambda n: n.graph["far0"]["far1"].append(StraightLane([490.0, 501.0], [510.0, 501.0])),
+          [500.0, 501.0], 0.0, ("far0", "far1", 1))
+    check(lambda n: n.graph["far0"].update(far2=[StraightLane([500.0, 499.0], [500.0, 520.0])]),
+          [500.0, 510.0], np.pi / 2, ("far0", "far2", 0))
+    check(lambda n: n.graph.update(far3={"far4": [StraightLane([505.0, 495.0], [505.0, 520.0])]}),
+          [505.0, 515.0], np.pi / 2, ("far3", "far4", 0))
+    check(lambda n: n.graph.__setitem__("far0", {"far1": [StraightLane([0.0, 60.0], [4.0, 60.0])]}),
+          [2.0, 60.0], 0.0, ("far0", "far1", 0))
+
+    def shift(n):  # geometry changed in place: the documented contract is to clear the table
+        lane = n.get_lane(("o0", "ir0", 0))
+        lane.start = lane.start + np.array([30.0, 0.0])
+        if isinstance(n, FastRoadNetwork):
+            n.clear_lane_table()
+
+    check(shift, [32.0, 60.0], -np.pi / 2, ("o0", "ir0", 0))
+
+    # Copies and pickles drop the table and rebuild it from their own lanes.
+    for clone in (copy.deepcopy(fast), pickle.loads(pickle.dumps(fast))):
+        assert type(clone) is FastRoadNetwork and "_lane_table" not in vars(clone)
+        queries = [(np.array([32.0, 60.0]), -np.pi / 2), (np.array([505.0, 515.0]), None)]
+        assert _closest_lane_mismatches(clone, stock, queries) == 0
+        assert clone._table().lanes[0] is clone.graph["o0"]["ir0"][0]
+
+
+def test_make_fast_network_converts_in_place(network):
+    plain = copy.deepcopy(network)
+    graph = plain.graph
+    assert make_fast_network(plain) is plain and type(plain) is FastRoadNetwork and plain.graph is graph
+    assert make_fast_network(plain) is plain
+
+    class CustomNetwork(RoadNetwork):
+        pass
+
+    custom = CustomNetwork()
+    with pytest.raises(TypeError):
+        make_fast_network(custom)
+    assert type(FastRegulatedRoad(network=custom).network) is CustomNetwork  # left as it is
+    assert FastRegulatedRoad().network is None
+    road = FastRegulatedRoad(network=plain)
+    assert road.network is plain

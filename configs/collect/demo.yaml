@@ -1,0 +1,11 @@
+# `make demo`: a small expert dataset (about 1-2 minutes): every scenario, 3 connected vehicles.
+episodes: 20
+seed: 0
+scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, dense_traffic]
+env:
+  n_vehicles: 3
+  duration: 20.0
+latency_ms: [0, 200, 400]
+packet_loss: [0.0, 0.2]
+pose_noise: [0.0, 0.4]
+policy: expert

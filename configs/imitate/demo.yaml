@@ -1,0 +1,15 @@
+# `make demo`: the default D2P planner for two epochs on the demo dataset, then the default benchmark.
+model: [default]
+data: demo
+epochs: 2
+batch_size: 64
+val_fraction: 0.15
+log_every: 10
+optim:
+  lr: 1.0e-3
+  warmup_steps: 30
+loss:
+  router_anneal_steps: 100
+eval_config: default
+eval_benchmark: default
+eval_workers: 2

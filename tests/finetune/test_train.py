@@ -1,0 +1,162 @@
+"""End to end: a short PPO run on a tiny planner, its files and metrics, frozen weights, resume, seeds, workers."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from d2p_rl.checkpoint import load_checkpoint
+from d2p_rl.config import load_config, merge_config
+from d2p_rl.finetune.config import FinetuneConfig
+from d2p_rl.finetune.env import SeededPettingZooWrapper, check_disjoint_seeds
+from d2p_rl.finetune.train import REQUIRED_METRICS, finetune
+from d2p_rl.imitation.policy import PlannerPolicy, planner_from_checkpoint
+from d2p_rl.model import build_planner, load_planner_config
+
+
+def _cfg(bench, **kw) -> FinetuneConfig:
+    base = {"env": {"n_vehicles": 2, "duration": 3.0, "scenario": "any"}, "frames_per_batch": 100,
+            "total_frames": 200, "ppo": {"epochs": 2, "minibatch_size": 25, "critic_warmup": 0, "lr": 1e-3},
+            "eval_config": "smoke", "eval_benchmark": str(bench), "eval_workers": 1, "eval_every": 0}
+    base.update(kw)
+    return merge_config(FinetuneConfig, base)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, tiny_checkpoint, tiny_bench):
+    out = tmp_path_factory.mktemp("ft_run")
+    summary = finetune(_cfg(tiny_bench), out=out, algo="ppo", checkpoint=str(tiny_checkpoint))
+    return out, summary
+
+
+def _rows(out):
+    with open(out / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_short_run_writes_the_run_folder_and_every_metric(run):
+    out, summary = run
+    for f in ("config.yaml", "metrics.csv", "last.pt", "best.pt", "summary.json", "learning_curve.png",
+              "eval/summary.json", "eval/iter_0000/summary.json", "eval/iter_0002/summary.json"):
+        assert (out / f).is_file(), f
+    assert list((out / "tb").glob("events.*"))
+    assert summary["iterations"] == 2 and summary["frames"] == 200
+    rows = _rows(out)
+    header = list(rows[0])
+    for key in (*REQUIRED_METRICS, "moe/ego/load_0", "moe/ego/entropy", "moe/ego/cv", "moe/road/load_5",
+                "moe/road/entropy", "moe/road/cv", "eval/ds"):
+        assert key in header, key
+    train_rows = [r for r in rows if r["step"] in ("1", "2")]
+    assert len(train_rows) == 2
+    for r in train_rows:
+        for key in REQUIRED_METRICS:
+            assert np.isfinite(float(r[key])), (key, r[key])  # 3 s routes: several end in every batch
+        assert abs(sum(float(r[f"moe/ego/load_{i}"]) for i in range(6)) - 1) < 1e-5
+    assert rows[0]["step"] == "0" and rows[0]["eval/ds"] != ""  # the imitation policy's DS, the one to beat
+
+
+def test_output_checkpoints_drive_like_any_planner(run, tiny_checkpoint):
+    out, _ = run
+    for name in ("best.pt", "last.pt"):
+        planner, ckpt = planner_from_checkpoint(out / name)
+        assert ckpt["kind"] == "finetune" and "model_config" in ckpt
+    from d2p_rl.envs import parallel_env
+
+    env = parallel_env(n_vehicles=1, duration=0.6)
+    obs, _ = env.reset(seed=123)
+    policy = PlannerPolicy.from_checkpoint(out / "last.pt")
+    while env.agents:
+        obs, *_ = env.step(policy.act(env, obs))
+
+
+def test_only_decoder_routers_and_log_std_trained(run, tiny_checkpoint):
+    out, _ = run
+    init = load_checkpoint(tiny_checkpoint)["model"]
+    last = load_checkpoint(out / "last.pt")
+    planner = build_planner(load_planner_config("tiny"))
+    groups = planner.param_groups()
+    names = {id(p): n for n, p in planner.named_parameters()}
+    trainable = {names[id(p)] for p in groups["decoder"] + groups["router"]}
+    assert trainable and any("gate" in n for n in trainable)
+    changed = {n for n in init if not torch.equal(init[n], last["model"][n])}
+    frozen = set(init) - trainable
+    assert not changed & frozen, f"frozen weights moved: {sorted(changed & frozen)[:5]}"
+    for group in ("decoder", "router"):
+        assert any(names[id(p)] in changed for p in groups[group]), f"no {group} weight changed"
+    assert not torch.equal(last["algo_state"]["log_std"], torch.full((10, 2), float(np.log(0.1))))
+    n_opt = sum(len(g["params"]) for g in last["algo_state"]["optimizer"]["param_groups"])
+    n_critic = len(last["algo_state"]["critic"])
+    assert n_opt == len(trainable) + 1 + n_critic  # decoder + routers, log-std, critic: nothing frozen
+
+
+def test_resume_continues_from_last_checkpoint(run, tmp_path, tiny_checkpoint, tiny_bench):
+    import shutil
+
+    out, _ = run
+    resumed = tmp_path / "resumed"
+    shutil.copytree(out, resumed)
+    summary = finetune(_cfg(tiny_bench, total_frames=300, eval_at_start=False), resume=str(resumed),
+                       checkpoint=str(tiny_checkpoint))
+    assert summary["iterations"] == 3 and summary["frames"] == 300
+    steps = [r["step"] for r in _rows(resumed)]
+    assert steps == ["0", "1", "2", "3"]
+    assert load_checkpoint(resumed / "last.pt")["iteration"] == 3
+
+
+def test_training_seeds_are_drawn_from_a_range_disjoint_from_the_benchmark(tiny_bench):
+    check_disjoint_seeds((0, 10000), "default")
+    with pytest.raises(ValueError, match="overlap the seeds of eval benchmark"):
+        check_disjoint_seeds((0, 20000), "default")
+    with pytest.raises(ValueError, match="overlap"):
+        check_disjoint_seeds((9000, 10001), str(tiny_bench))
+    from d2p_rl.envs import parallel_env
+
+    env = SeededPettingZooWrapper(parallel_env(n_vehicles=1, duration=0.4), use_mask=True, done_on_any=False,
+                                  seed_range=(500, 510), stream=(0, 0, 0))
+    for _ in range(5):
+        env.reset()
+    assert len(env.episode_seeds) == 6 and all(500 <= s < 510 for s in env.episode_seeds)
+
+
+def test_missing_checkpoint_and_bad_flags_fail_clearly(tmp_path, tiny_bench):
+    with pytest.raises(ValueError, match="--checkpoint"):
+        finetune(_cfg(tiny_bench), out=tmp_path)
+    with pytest.raises(ValueError, match="workers"):
+        finetune(_cfg(tiny_bench), out=tmp_path, workers=3, checkpoint="x.pt")  # 100 frames / 3 workers
+
+
+def test_two_workers_collect_with_the_weights_pushed_after_an_update(tiny_checkpoint):
+    """MultiSyncCollector (spawned workers): each batch holds both workers' frames, and after
+    update_policy_weights_() the workers' actions come from the updated planner."""
+    from d2p_rl.finetune.features import PlannerSplit, freeze_for_finetuning
+    from d2p_rl.finetune.modules import build_actor, build_policy
+    from d2p_rl.finetune.train import build_collector, env_factories, load_planner
+
+    cfg = load_config(FinetuneConfig, "finetune", "smoke", ["eval_benchmark=''", "frames_per_batch=20", "workers=2"])
+    planner, ckpt = load_planner(tiny_checkpoint)
+    freeze_for_finetuning(planner)
+    split = PlannerSplit(planner)
+    actor = build_actor(split, 0.1)
+    collector = build_collector(cfg, env_factories(cfg, planner, ckpt["model_config"], 0), build_policy(actor))
+
+    def recomputed_loc(batch):
+        with torch.no_grad():
+            return actor(batch.select(*actor.in_keys).clone())["vehicle", "loc"]
+
+    try:
+        it = iter(collector)
+        first = next(it)
+        assert first.shape == (2, 10)  # stacked: worker x time
+        alive = first["vehicle", "mask"]
+        torch.testing.assert_close(first["vehicle", "loc"][alive], recomputed_loc(first)[alive])
+        with torch.no_grad():
+            planner.head.head.bias.add_(torch.tensor([3.0, -2.0]) / planner.waypoint_scale)  # shift every waypoint
+        collector.update_policy_weights_()
+        second = next(it)
+        alive = second["vehicle", "mask"]
+        torch.testing.assert_close(second["vehicle", "loc"][alive], recomputed_loc(second)[alive])
+        stale = second["vehicle", "loc"] - torch.tensor([3.0, -2.0])
+        assert not torch.allclose(second["vehicle", "loc"][alive], stale[alive])
+    finally:
+        collector.shutdown()

@@ -50,6 +50,13 @@ COMMANDS: dict[str, Command] = {
                        "d2p_rl.imitation.train:ImitateConfig", "d2p_rl.imitation.train:imitate", "imitate",
                        flags={"--data": {"default": None, "help": "an existing dataset folder"},
                               "--resume": {"default": None, "help": "a run folder to continue from its last.pt"}}),
+    "finetune": Command("PPO fine-tuning of the AR decoder and MoE routers of a planner checkpoint (torchrl)",
+                        "d2p_rl.finetune.config:FinetuneConfig", "d2p_rl.finetune.train:finetune", "finetune",
+                        flags={"--algo": {"default": None, "help": "on-policy algorithm from the registry (ppo)"},
+                               "--checkpoint": {"default": None, "help": "the planner checkpoint to start from"},
+                               "--resume": {"default": None, "help": "a run folder to continue from its last.pt"},
+                               "--workers": {"default": None, "type": int,
+                                             "help": "collector processes (MultiSyncCollector when > 1)"}}),
     "evaluate": Command("closed-loop benchmark of a policy: DS/RC/IS per scenario, summary.json, routes.csv",
                         "d2p_rl.evaluate:EvalConfig", "d2p_rl.evaluate:evaluate", "evaluate", flags={
                             "--policy": {"default": None, "help": "a scripted policy: expert, route, idle"},

@@ -194,7 +194,9 @@ class PPO(OnPolicyAlgorithm):
             sample_log_prob=LOG_PROB_KEY,
             value=VALUE_KEY,
             done=(GROUP, "done"),
-            terminated=(GROUP, "terminated"),
+            # A route's score is final when it ends, the time limit included: by default a truncated route is
+            # terminal for the value too (its return is over; the critic sees the elapsed time).
+            terminated=(GROUP, "terminated") if cfg.bootstrap_truncated else (GROUP, "done"),
             advantage=ADVANTAGE_KEY,
             value_target=VALUE_TARGET_KEY,
         )
@@ -257,7 +259,6 @@ class PPO(OnPolicyAlgorithm):
         stopped_early = 0.0
         for _ in range(cfg.epochs):
             perm = torch.randperm(N, generator=self.generator)
-            epoch_kl = []
             for start in range(0, N - mb + 1, mb):
                 sub = data[perm[start:start + mb]]
                 if not sub.get(MASK_KEY).any():
@@ -278,10 +279,11 @@ class PPO(OnPolicyAlgorithm):
                          "grad_norm": gn_pi, "critic_grad_norm": gn_v, **stats}
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
-                epoch_kl.append(float(stats["approx_kl"]))
                 n_mb += 1
-            if cfg.target_kl > 0 and epoch_kl and sum(epoch_kl) / len(epoch_kl) > cfg.target_kl and not warmup:
-                stopped_early = 1.0
+                if cfg.target_kl > 0 and not warmup and float(stats["approx_kl"]) > cfg.target_kl:
+                    stopped_early = 1.0  # the policy left the trust region: no more steps on this batch
+                    break
+            if stopped_early:
                 break
         metrics = {f"losses/{k}": v / max(n_mb, 1) for k, v in sums.items()}
         metrics["losses/grad_norm"] = metrics.pop("losses/grad_norm", 0.0)

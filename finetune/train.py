@@ -284,6 +284,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     # planner: frozen trunk, trainable decoder + routers; the imitation policy as the anchor's reference ------
     planner, ckpt = load_planner(out / "last.pt" if last is not None else cfg.checkpoint)
     model_config = ckpt["model_config"]
+    init_checkpoint = last.get("init_checkpoint", "") if last is not None else cfg.checkpoint
     reference_planner = copy.deepcopy(planner)
     policy_params = freeze_for_finetuning(planner)
     names = trainable_names(planner)
@@ -320,7 +321,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
                 "kind": "finetune", "algo": cfg.algo, "algo_state": algorithm.state_dict(),
                 "reference": {n: named[n].detach().clone() for n in names}, "iteration": iteration,
                 "frames": frames, "best_ds": best_ds, "baseline_ds": baseline_ds, "elapsed_s": elapsed,
-                "init_checkpoint": cfg.checkpoint, "rng": _rng_state()}
+                "init_checkpoint": init_checkpoint, "rng": _rng_state()}
 
     log = MetricsLog(out, True)
     log.truncate(iteration)
@@ -387,7 +388,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     summary: dict[str, Any] = {"out": str(out), "algo": cfg.algo, "iterations": iteration, "frames": frames,
                                "train_s": elapsed, "sps": frames / max(elapsed, 1e-9), "workers": cfg.workers,
                                "baseline_ds": baseline_ds, "best_ds": best_ds if math.isfinite(best_ds) else None,
-                               "init_checkpoint": cfg.checkpoint}
+                               "init_checkpoint": init_checkpoint}
     if (eval_dir / "best.json").is_file():
         best = json.loads((eval_dir / "best.json").read_text())
         (eval_dir / "summary.json").write_text(json.dumps({**best, "baseline_ds": baseline_ds}, indent=2))

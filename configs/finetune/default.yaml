@@ -18,9 +18,10 @@ workers: 2
 ppo:
   epochs: 4
   minibatch_size: 64
-  lr: 5.0e-5
+  lr: 1.0e-6
+  target_kl: 0.05
   critic_lr: 1.0e-3
-  init_std: 0.1
+  init_std: 0.02
   anchor: l1
   anchor_coeff: 0.1
   critic_warmup: 1

@@ -59,7 +59,7 @@ class VeerFirst(TensorDictModuleBase):
 def setup():
     """(env, split, actor, critic) on a fresh tiny planner, decoder + routers trainable."""
     planner, cfg = tiny_planner()
-    factory = EnvFactory({"n_vehicles": 2, "duration": 4.0, "scenario": "occluded_crossing"}, {}, to_dict(cfg),
+    factory = EnvFactory({"n_vehicles": 2, "duration": 3.0, "scenario": "occluded_crossing"}, {}, to_dict(cfg),
                          planner.state_dict(), (0, 100), seed=0)
     env = factory()
     freeze_for_finetuning(planner)
@@ -70,7 +70,8 @@ def setup():
 
 @pytest.fixture(scope="module")
 def departure_rollout(setup):
-    """20 steps: vehicle_0 departs after 4 steps (route deviation), vehicle_1 keeps driving."""
+    """20 steps: vehicle_0 departs after 4 steps (route deviation), vehicle_1 keeps driving to the 3 s time
+    limit (truncated), then a new episode starts."""
     env, split, actor, critic = setup
     torch.manual_seed(0)
     with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
@@ -78,4 +79,5 @@ def departure_rollout(setup):
     mask = batch.get(("vehicle", "mask"))
     assert (~mask[:, 0]).sum() >= 5, "vehicle_0 should have left early"
     assert mask[~mask[:, 0], 1].sum() >= 5, "vehicle_1 should drive on while vehicle_0 is gone"
+    assert batch["next", "vehicle", "truncated"].any(), "a route should reach the time limit"
     return batch

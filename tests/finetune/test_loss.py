@@ -76,9 +76,11 @@ class _RSUValue(nn.Module):
         return 3.0 * comm_rate[..., None] + 1.0
 
 
-def test_gae_writes_vehicle_keys_and_an_rsu_gae_does_not_overwrite_them(setup, departure_rollout):
+@pytest.mark.parametrize("bootstrap_truncated", [False, True])
+def test_gae_writes_vehicle_keys_and_an_rsu_gae_does_not_overwrite_them(setup, departure_rollout,
+                                                                       bootstrap_truncated):
     env, split, actor, critic = setup
-    algo = _ppo(setup, gamma=0.9, lmbda=0.8)
+    algo = _ppo(setup, gamma=0.9, lmbda=0.8, bootstrap_truncated=bootstrap_truncated)
     batch = departure_rollout.clone()
     with torch.no_grad():
         algo.loss.value_estimator(batch)
@@ -87,13 +89,15 @@ def test_gae_writes_vehicle_keys_and_an_rsu_gae_does_not_overwrite_them(setup, d
         assert key not in batch.keys()  # noqa: SIM118 (TensorDict has no `in`); nothing at the root
     adv = batch["vehicle", "advantage"].clone()
 
-    # manual GAE per vehicle (time is dim 0): bootstrap unless terminated, cut the recursion when done
+    # manual GAE per vehicle (time is dim 0): bootstrap unless terminated (by default the time limit ends
+    # a route's return too), cut the recursion when done
     v = batch["vehicle", "state_value"].squeeze(-1)
     with torch.no_grad():
         v_next = critic(batch["next"].clone())["vehicle", "state_value"].squeeze(-1)
     r = batch["next", "vehicle", "reward"].squeeze(-1)
     done = batch["next", "vehicle", "done"].squeeze(-1).float()
-    term = batch["next", "vehicle", "terminated"].squeeze(-1).float()
+    term = batch["next", "vehicle", "terminated" if bootstrap_truncated else "done"].squeeze(-1).float()
+    assert (batch["next", "vehicle", "truncated"] & ~batch["next", "vehicle", "terminated"]).any()
     manual = torch.zeros_like(v)
     running = torch.zeros(v.shape[1])
     for t in reversed(range(v.shape[0])):
@@ -126,13 +130,18 @@ def test_final_observation_of_a_route_has_features_for_the_critic(departure_roll
 
 
 def test_update_reports_masked_diagnostics(setup, departure_rollout):
-    algo = _ppo(setup, epochs=2, minibatch_size=10, critic_warmup=0)
+    algo = _ppo(setup, epochs=2, minibatch_size=10, critic_warmup=0, target_kl=0.0)
     metrics = algo.update(departure_rollout.clone(), iteration=0)
     for key in ("losses/policy", "losses/value", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
                 "losses/explained_variance", "losses/grad_norm", "policy/log_std"):
         assert key in metrics, key
     assert metrics["losses/minibatches"] == 4
     assert metrics["losses/approx_kl"] >= 0 and 0 <= metrics["losses/clipfrac"] <= 1
+    assert metrics["losses/early_stop"] == 0
+    # a tight target KL stops the update as soon as the policy has moved (after at most one step)
+    strict = _ppo(setup, epochs=2, minibatch_size=10, critic_warmup=0, target_kl=1e-9).update(
+        departure_rollout.clone(), iteration=0)
+    assert strict["losses/minibatches"] <= 2 and strict["losses/early_stop"] == 1
 
 
 def test_registry_builds_by_name_and_rejects_unknown_or_duplicate_names(setup):

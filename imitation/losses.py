@@ -89,6 +89,7 @@ def router_stats(expert_indices: Mapping[str, torch.Tensor],
     """Per tokenizer: load of each expert (fraction of top-k assignments), router entropy (nats, of the
     mean gate distribution and per token) and coefficient of variation of the load."""
     out: dict[str, float] = {}
+    router_logits = {k: v.detach() for k, v in router_logits.items()}
     for name, idx in expert_indices.items():
         n_experts = router_logits[name].shape[-1]
         load = torch.bincount(idx.reshape(-1), minlength=n_experts).float()

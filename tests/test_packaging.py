@@ -16,7 +16,8 @@ def test_wheel_contains_and_imports_every_module(tmp_path, repo_root):
     names = zipfile.ZipFile(wheel).namelist()
     sources = [p for pkg, folder in (("d2p_rl", "d2p_rl"), ("d2p_rl/envs", "envs"))
                for p in (repo_root / folder).glob("*.py")]
-    for pkg, folder in (("d2p_rl", "d2p_rl"), ("d2p_rl/envs", "envs"), ("d2p_rl/model", "d2p_rl/model")):
+    for pkg, folder in (("d2p_rl", "d2p_rl"), ("d2p_rl/envs", "envs"), ("d2p_rl/model", "d2p_rl/model"),
+                        ("d2p_rl/imitation", "imitation"), ("d2p_rl/finetune", "finetune")):
         for src in (repo_root / folder).glob("*.py"):
             assert f"{pkg}/{src.name}" in names, src
     assert sources

@@ -11,13 +11,14 @@ synchronised.
 Measured per model config: batch-1 latency, latency at batch = ``n_vehicles`` with the RSU stream
 encoded once (``Planner.encode_road`` on one message, then ``forward(obs, road=...)``) and, for
 comparison, with every vehicle encoding it, and training samples/s (forward + L1 loss + backward + AdamW
-step at ``train_batch``).
+step at ``train_batch``; ``train_batch`` / median step time, robust to a busy shared machine).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import statistics
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -203,12 +204,14 @@ def _train_throughput(
     for _ in range(cfg.train_warmup):
         step()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    sync()
-    t0 = time.perf_counter()
+    times = []
     for _ in range(cfg.train_iters):
+        sync()
+        t0 = time.perf_counter()
         step()
-    sync()
-    return cfg.train_batch * cfg.train_iters / (time.perf_counter() - t0)
+        sync()
+        times.append(time.perf_counter() - t0)
+    return cfg.train_batch / statistics.median(times)
 
 
 def bench_model(name: str, cfg: BenchPlannerConfig, device: torch.device) -> dict:
@@ -229,7 +232,7 @@ def bench_model(name: str, cfg: BenchPlannerConfig, device: torch.device) -> dic
     obs = random_observation(n, device, g)
     message = obs["rsu_bev"][:1]  # one RSU message received by all n vehicles
     shared_obs = {k: v for k, v in obs.items() if k != "rsu_bev"}
-    shared_obs["rsu_bev"] = message.expand(n, *message.shape[1:])
+    shared_obs["rsu_bev"] = message.expand(n, *message.shape[1:])  # (n, T, C, H, W), one message
 
     def shared() -> None:
         planner(shared_obs, road=planner.encode_road(message))

@@ -166,9 +166,8 @@ class PlanningFusion(nn.Module):
         road_map = self.warp(road, pose, self.ego_size)  # (B, C_m, h, w) in the ego grid
         road_map = torch.where(valid[:, None, None, None], road_map, torch.zeros_like(road_map))
         rd = self.road_tokenizer(road_map)  # tokens (B, k_r, d)
-        age = torch.where(
-            valid, obs["rsu_age"].reshape(B), torch.zeros_like(valid, dtype=rd.tokens.dtype)
-        )  # (B,)
+        age = obs["rsu_age"].reshape(B)  # (B,) [s]
+        age = torch.where(valid, age, torch.zeros_like(age))
         road_tokens = rd.tokens + self.age(age[:, None])[:, None, :]  # (B, k_r, d)
         k_e, k_r = ego.tokens.shape[1], road_tokens.shape[1]
         mask = torch.cat([valid.new_ones(B, k_e), valid[:, None].expand(B, k_r)], dim=1)  # (B, k_e + k_r)
@@ -238,13 +237,15 @@ class LateFusion(nn.Module):
         """Ego raster (B, T, C, H, W) float + RSU layers (B_r, T, n, H_r, W_r) -> merged ego raster."""
         B, T, C, H, W = bev.shape
         Br, _, n, Hr, Wr = road.shape
-        warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size).reshape(B, T, n, H, W)
+        warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size)  # (B, T*n, H, W)
+        warped = warped.reshape(B, T, n, H, W)  # (B, T, n, H, W)
         warped = torch.where(valid[:, None, None, None, None], warped, torch.zeros_like(warped))
         obj_r, vel_r = (
             warped[:, :, : self.n_obj],
             warped[:, :, self.n_obj :] - VELOCITY_ZERO,
         )  # (B, T, n_obj|2, H, W)
-        c, s = torch.cos(pose[:, 2]).reshape(B, 1, 1, 1), torch.sin(pose[:, 2]).reshape(B, 1, 1, 1)
+        c = torch.cos(pose[:, 2]).reshape(B, 1, 1, 1)  # (B, 1, 1, 1)
+        s = torch.sin(pose[:, 2]).reshape(B, 1, 1, 1)  # (B, 1, 1, 1)
         vx = c * vel_r[:, :, 0] - s * vel_r[:, :, 1]  # (B, T, H, W): RSU axes -> ego axes
         vy = s * vel_r[:, :, 0] + c * vel_r[:, :, 1]  # (B, T, H, W)
         vel_r = torch.stack([vx, vy], dim=2) + VELOCITY_ZERO  # (B, T, 2, H, W)
@@ -300,7 +301,8 @@ class PerceptionFusion(nn.Module):
         valid, pose = rsu_link(obs)
         ego_f = self.ego.stream(raster_to_float(obs["bev"]))  # (B, T, C, H, W)
         H, W = self.size
-        road_f = self.warp(road.reshape(Br, T * C, h, w), pose, self.size).reshape(B, T, C, H, W)
+        road_f = self.warp(road.reshape(Br, T * C, h, w), pose, self.size)  # (B, T*C, H, W)
+        road_f = road_f.reshape(B, T, C, H, W)  # (B, T, C, H, W) in the ego grid
         cover = self.warp(road.new_ones(1, 1, h, w), pose, self.size)  # (B, 1, H, W)
         cover = torch.where(valid[:, None, None, None], cover, torch.zeros_like(cover))[
             :, None

@@ -77,5 +77,5 @@ class PoseWarp(nn.Module):
         Bx, C, h, w = x.shape
         theta = pose_to_theta(pose, self.src, self.dst)  # (B, 2, 3)
         grid = F.affine_grid(theta, [B, C, *size], align_corners=False)  # (B, H, W, 2)
-        x = x.expand(B, C, h, w) if Bx != B else x
+        x = x.expand(B, C, h, w) if Bx != B else x  # (B, C, h, w): one message shared by all poses
         return F.grid_sample(x, grid, mode=self.mode, padding_mode="zeros", align_corners=False)

@@ -9,7 +9,7 @@ iters: 50
 trim: 0.1
 train_batch: 64
 train_warmup: 1
-train_iters: 3
+train_iters: 5
 device: auto
 threads: null
 seed: 0

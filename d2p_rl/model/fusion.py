@@ -131,6 +131,12 @@ class EgoStream(nn.Module):
         return self.tokenizer(self.motion(self.stream(bev)))
 
 
+def road_stream(cfg: PlannerConfig) -> Stream:
+    """The road encoder with channel-wise purification (the paper's roadside feature purification)."""
+    return Stream(cfg.road_encoder, spaces.RSU_CHANNELS, cfg.road_motion.occupancy,
+                  PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]))
+
+
 class PlanningFusion(nn.Module):
     """D2P: separate ego and road streams; fusion is left to the planning head's attention."""
 
@@ -138,12 +144,7 @@ class PlanningFusion(nn.Module):
         super().__init__()
         sizes = _grid_sizes(cfg)
         self.ego = EgoStream(cfg)
-        self.road_stream = Stream(
-            cfg.road_encoder,
-            spaces.RSU_CHANNELS,
-            cfg.road_motion.occupancy,
-            PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]),
-        )
+        self.road_stream = road_stream(cfg)
         self.road_motion = MotionNetwork(cfg.road_motion, self.road_stream.out_channels, cfg.t_hist)
         self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, cfg.warp.mode)
         self.ego_size = sizes["ego_motion"]
@@ -279,12 +280,7 @@ class PerceptionFusion(nn.Module):
         super().__init__()
         sizes = _grid_sizes(cfg)
         self.ego = EgoStream(cfg)
-        self.road_stream = Stream(
-            cfg.road_encoder,
-            spaces.RSU_CHANNELS,
-            cfg.road_motion.occupancy,
-            PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]),
-        )
+        self.road_stream = road_stream(cfg)
         self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, cfg.warp.mode)
         self.size = sizes["ego_features"]
         self.logits = nn.Parameter(torch.zeros(2, self.ego.stream.out_channels))

@@ -19,8 +19,9 @@ from d2p_rl.model.layers import conv_stage
 
 
 def raster_to_float(x: torch.Tensor) -> torch.Tensor:
-    """uint8 raster in [0, 255] -> float in [0, 1] (the contract of ``d2p_rl.spaces``)."""
-    return x.float() / 255.0
+    """uint8 raster in [0, 255] -> float in [0, 1] (the contract of ``d2p_rl.spaces``): ``x.float() / 255``,
+    divided in place on the fresh float copy (one pass less over the largest tensors of the planner)."""
+    return x.to(torch.float32).div_(255.0)
 
 
 class BEVEncoder(nn.Module):
@@ -58,6 +59,6 @@ class Occupancy(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, T, C, H, W = x.shape
-        occ = x.index_select(2, self.index).reshape(B * T, self.out_channels, H, W)  # (B*T, n_occ, H, W)
-        occ = F.avg_pool2d(occ, self.factor)  # (B*T, n_occ, h, w)
+        pooled = F.avg_pool2d(x.reshape(B * T, C, H, W), self.factor)  # (B*T, C, h, w)
+        occ = pooled.index_select(1, self.index)  # (B*T, n_occ, h, w): select after pooling, 16x less copying
         return occ.reshape(B, T, *occ.shape[1:])  # (B, T, n_occ, h, w)

@@ -133,8 +133,12 @@ class EgoStream(nn.Module):
 
 def road_stream(cfg: PlannerConfig) -> Stream:
     """The road encoder with channel-wise purification (the paper's roadside feature purification)."""
-    return Stream(cfg.road_encoder, spaces.RSU_CHANNELS, cfg.road_motion.occupancy,
-                  PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]))
+    return Stream(
+        cfg.road_encoder,
+        spaces.RSU_CHANNELS,
+        cfg.road_motion.occupancy,
+        PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]),
+    )
 
 
 class PlanningFusion(nn.Module):

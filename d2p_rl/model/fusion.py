@@ -92,7 +92,11 @@ class Stream(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, T, C, H, W = x.shape
         f = self.purify(self.encoder(x))  # (B, T, C', h, w)
-        return torch.cat([f, self.occupancy(x)], dim=2)  # (B, T, C' + n_occ, h, w)
+        # concatenated in the MotionNetwork's Conv3d memory layout (B, C, T, h, w): the cat copies anyway,
+        # so the MotionNetwork's transpose to channels-first then needs no second copy
+        occ = self.occupancy(x)  # (B, T, n_occ, h, w)
+        y = torch.cat([f.transpose(1, 2), occ.transpose(1, 2)], dim=1)  # (B, C' + n_occ, T, h, w)
+        return y.transpose(1, 2)  # (B, T, C' + n_occ, h, w), a view
 
 
 def _grid_sizes(cfg: PlannerConfig) -> dict[str, tuple[int, int]]:

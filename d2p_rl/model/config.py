@@ -66,8 +66,8 @@ class EncoderConfig:
     the raster's metric window exactly (what the pose warp assumes). C = ``channels[-1]``.
     """
 
-    channels: list[int] = field(default_factory=lambda: [32, 32])
-    strides: list[int] = field(default_factory=lambda: [4, 1])
+    channels: list[int] = field(default_factory=lambda: [32])
+    strides: list[int] = field(default_factory=lambda: [4])
 
     def __post_init__(self) -> None:
         _strides("EncoderConfig", self.channels, self.strides)
@@ -122,7 +122,7 @@ class FFNConfig:
     renormalised gates) or ``dense`` (one SwiGLU MLP: the ``no_moe`` ablation)."""
 
     kind: str = "moe"
-    hidden: int = 128
+    hidden: int = 192
     n_experts: int = 6
     top_k: int = 3
 
@@ -164,7 +164,7 @@ class DecoderConfig:
 
     n_layers: int = 2
     n_heads: int = 4
-    ffn_hidden: int = 128
+    ffn_hidden: int = 192
     positions: str = "learned"
     rope_theta: float = 10000.0
     norm_eps: float = 1e-5
@@ -181,7 +181,7 @@ class DecoderConfig:
 class MLPHeadConfig:
     """The ``no_ar`` ablation: masked mean over context tokens -> MLP -> T_f x 2 (no adaptive fusion)."""
 
-    hidden: int = 128
+    hidden: int = 192
     n_layers: int = 2
 
     def __post_init__(self) -> None:
@@ -248,7 +248,7 @@ class PlannerConfig:
     name: str = "default"
     fusion: str = "planning"
     head: str = "ar"
-    d_model: int = 64
+    d_model: int = 96
     t_hist: int = spaces.T_HIST
     t_future: int = spaces.T_FUTURE
     waypoint_scale: float = 10.0

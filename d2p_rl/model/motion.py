@@ -9,15 +9,16 @@ Two block types, picked by ``MotionConfig.variant`` from :data:`MOTION_BLOCKS`:
 
 Both end with a T x 1 x 1 conv that folds the history into one map.
 
-Default: ``2plus1d``, chosen by measurement (fp32, this project's 2-core CPU, best of interleaved
-repeats because the machine is shared; FLOPs from ``torch.utils.flop_counter``):
+Default: ``2plus1d``, chosen by measurement (fp32, this project's 2-core CPU, best and median steps of
+interleaved repeats because the machine is shared; FLOPs from ``torch.utils.flop_counter``):
 
 - ``paper`` width (d = 256, 256-channel output): the 3D stack is 72 % of the planner's forward FLOPs
   (8.17 GFLOP per sample); (2+1)D cuts the planner to 5.70 GFLOP (-30 %) and was about 20 % faster
   both in training (6.4 vs 5.3 samples/s at batch 8) and at batch 1 (72 vs 88 ms).
-- ``default`` width: the two tie in wall time (274 vs 272 training samples/s at batch 64, 4.9 vs
-  5.0 ms at batch 1), since the encoders and per-op overhead dominate there; (2+1)D still has 9 % fewer
-  planner FLOPs (89.7 vs 98.3 MFLOP per sample) and 26 % fewer MotionNetwork parameters.
+- ``default`` width: about a tie in wall time (median training step 259-264 vs 242-247 samples/s at
+  batch 64 in two interleaved runs, best steps 279-283 vs 280-298; 4.3-4.5 ms at batch 1 for both),
+  since per-op overhead and memory traffic dominate at these sizes; (2+1)D still has 14 % fewer planner
+  FLOPs (54.1 vs 62.6 MFLOP per sample) and 26 % fewer MotionNetwork parameters.
 
 ``configs/model/paper.yaml`` keeps the paper's ``3d``; the ``motion_3d`` / ``motion_2plus1d`` overlays
 swap either way (``default+motion_3d``, ``paper+motion_2plus1d``).

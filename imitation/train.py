@@ -208,6 +208,7 @@ class MetricsLog:
         self.rows: list[dict[str, Any]] = []
         self.columns: list[str] = []
         self.writer = None
+        self._rewrite = True  # the first write (and the first after truncate) rewrites the whole file
         if enabled:
             if self.path.is_file():
                 with open(self.path, newline="") as f:
@@ -220,6 +221,7 @@ class MetricsLog:
     def truncate(self, step: int) -> None:
         """Drop rows logged after ``step`` (a resumed run re-logs them)."""
         self.rows = [r for r in self.rows if int(float(r["step"])) <= step]
+        self._rewrite = True
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         if not self.enabled:
@@ -228,10 +230,15 @@ class MetricsLog:
         self.rows.append(row)
         new = [k for k in row if k not in self.columns]
         self.columns += new
-        with open(self.path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.columns)
-            w.writeheader()
-            w.writerows(self.rows)
+        if new or self._rewrite:  # the header grew or rows were dropped: rewrite; otherwise append one row
+            self._rewrite = False
+            with open(self.path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=self.columns)
+                w.writeheader()
+                w.writerows(self.rows)
+        else:
+            with open(self.path, "a", newline="") as f:
+                csv.DictWriter(f, fieldnames=self.columns).writerow(row)
         for k, v in metrics.items():
             if isinstance(v, (int, float)) and math.isfinite(v):
                 self.writer.add_scalar(k, v, step)

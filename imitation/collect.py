@@ -34,7 +34,7 @@ from tqdm import tqdm
 from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, check_choice, check_range, to_dict, to_yaml
 from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
-from d2p_rl.envs.core import V2XParallelEnv
+from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS
@@ -54,6 +54,33 @@ from d2p_rl.imitation.dataset import (
 )
 
 MAX_LATENCY_MS = ChannelConfig().max_latency_ms
+LABELS = ("plan", "future")
+
+
+@dataclass
+class PerturbConfig:
+    """DART-style noise on what the vehicles execute (Laskey et al., 2017), never on the labels.
+
+    Behaviour cloning from clean demonstrations sees only the states the expert visits; in closed loop a
+    planner's small errors take it elsewhere (too fast, off the lane centre) and it never learnt to come
+    back. While a perturbation is active a vehicle drives the expert's plan re-timed by ``speed_scale``
+    and shifted sideways by ``lateral``; the recorded label stays the expert's clean plan from the state
+    actually reached, so the dataset holds the recoveries. Each vehicle redraws every ``segment`` seconds.
+    Needs ``labels: plan`` (actual futures would record the noise as the demonstration).
+    """
+
+    prob: float = 0.5  # probability that a segment is perturbed
+    segment: float = 2.0  # [s] duration of one draw
+    speed_scale: list[float] = field(default_factory=lambda: [0.6, 1.35])  # [lo, hi] progress factor, uniform
+    lateral: float = 0.8  # [m] sideways shift of the executed plan, uniform in [-lateral, lateral]
+    ramp: int = 5  # waypoints over which the shift grows from 0 to its full value
+
+    def __post_init__(self) -> None:
+        check_range("perturb.prob", self.prob, 0.0, 1.0)
+        check_range("perturb.segment", self.segment, S.POLICY_DT)
+        _check_interval("perturb.speed_scale", self.speed_scale, 0.0, None)
+        check_range("perturb.lateral", self.lateral, 0.0, 3.0)
+        check_range("perturb.ramp", self.ramp, 1, S.T_FUTURE)
 
 
 @dataclass
@@ -69,6 +96,8 @@ class CollectConfig:
     pose_noise: list[float] = field(default_factory=lambda: [0.0, 0.6])  # [lo, hi] std [m] and [deg], uniform
     comm_range: float = 150.0  # [m]
     policy: str = "expert"  # a name in d2p_rl.envs.POLICIES
+    labels: str = "plan"  # "plan": the policy's plan at t; "future": the positions actually reached at t+1..t+10
+    perturb: PerturbConfig = field(default_factory=PerturbConfig)
 
     def __post_init__(self) -> None:
         check_range("episodes", self.episodes, 1)
@@ -85,6 +114,10 @@ class CollectConfig:
         _check_interval("pose_noise", self.pose_noise, 0.0, None)
         check_range("comm_range", self.comm_range, 0.0)
         check_choice("policy", self.policy, list(POLICIES))
+        check_choice("labels", self.labels, list(LABELS))
+        if self.labels == "future" and self.perturb.prob > 0:
+            raise ConfigError("perturb.prob > 0 needs labels=plan: with labels=future the perturbed motion "
+                              "would be recorded as the demonstration (set perturb.prob=0 or labels=plan)")
 
 
 def _check_interval(name: str, value: list[float], lo: float, hi: float | None) -> None:
@@ -103,11 +136,12 @@ class EpisodeSpec:
     env_seed: int
     env: EnvConfig
     channel: ChannelConfig
+    perturb_seed: int = 0
 
 
 def episode_spec(cfg: CollectConfig, index: int) -> EpisodeSpec:
     """The scenario, env seed and channel of episode ``index``: a pure function of ``(cfg, index)``."""
-    env_ss, channel_ss = np.random.SeedSequence([cfg.seed, index]).spawn(2)
+    env_ss, channel_ss, perturb_ss = np.random.SeedSequence([cfg.seed, index]).spawn(3)
     env_seed = int(np.random.default_rng(env_ss).integers(2**31 - 1))
     rng = np.random.default_rng(channel_ss)
     channel = ChannelConfig(
@@ -118,7 +152,70 @@ def episode_spec(cfg: CollectConfig, index: int) -> EpisodeSpec:
     )
     scenario = cfg.scenarios[index % len(cfg.scenarios)]
     env = dataclasses.replace(cfg.env, scenario=scenario, render_mode=None)
-    return EpisodeSpec(index, scenario, env_seed, env, channel)
+    perturb_seed = int(np.random.default_rng(perturb_ss).integers(2**31 - 1))
+    return EpisodeSpec(index, scenario, env_seed, env, channel, perturb_seed)
+
+
+def retime_plan(waypoints: np.ndarray, scale: float) -> np.ndarray:
+    """The same path driven ``scale`` times as fast: waypoint k moves to arc length ``scale * s_k``.
+
+    ``waypoints`` (T_f, 2) in the ego frame; the path starts at the origin. Beyond the plan's end the path
+    is extended along its last segment (a plan that stops stays stopped: its arc lengths are ~0)."""
+    pts = np.concatenate([np.zeros((1, 2)), np.asarray(waypoints, np.float64)])  # (T_f + 1, 2)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])  # (T_f + 1,)
+    target = scale * arc[1:]
+    out = np.empty_like(pts[1:])
+    moving = np.nonzero(seg > 1e-6)[0]
+    for k, s in enumerate(target):
+        if not len(moving):
+            out[k] = pts[k + 1]
+            continue
+        j = int(np.searchsorted(arc, s, side="right") - 1)
+        j = min(max(j, 0), len(seg) - 1)
+        if s >= arc[-1]:  # extrapolate along the last segment that moves
+            j = int(moving[-1])
+        if seg[j] <= 1e-6:
+            out[k] = pts[j + 1]
+            continue
+        out[k] = pts[j] + (pts[j + 1] - pts[j]) * (s - arc[j]) / seg[j]
+    return out.astype(np.float32)
+
+
+class Perturber:
+    """Per-vehicle DART perturbations of executed plans (see :class:`PerturbConfig`)."""
+
+    def __init__(self, cfg: PerturbConfig, seed: int) -> None:
+        self.cfg = cfg
+        self.rng = np.random.default_rng(seed)
+        self.steps_per_segment = max(1, round(cfg.segment / S.POLICY_DT))
+        self.state: dict[str, tuple[bool, float, float]] = {}
+        self.active_steps = 0
+        self.steps = 0
+
+    def _draw(self) -> tuple[bool, float, float]:
+        active = bool(self.rng.random() < self.cfg.prob)
+        scale = float(self.rng.uniform(*self.cfg.speed_scale))
+        lateral = float(self.rng.uniform(-self.cfg.lateral, self.cfg.lateral))
+        return active, scale, lateral
+
+    def __call__(self, step: int, plans: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The plans to execute at policy step ``step`` (the inputs are left untouched)."""
+        out = {}
+        ramp = np.minimum(1.0, np.arange(1, S.T_FUTURE + 1) / self.cfg.ramp)  # (T_f,)
+        for a in sorted(plans):
+            if step % self.steps_per_segment == 0 or a not in self.state:
+                self.state[a] = self._draw()
+            active, scale, lateral = self.state[a]
+            self.steps += 1
+            if not active or self.cfg.prob == 0.0:
+                out[a] = plans[a]
+                continue
+            self.active_steps += 1
+            wp = retime_plan(plans[a], scale)
+            wp[:, 1] += lateral * ramp
+            out[a] = np.clip(wp, -WAYPOINT_LIMIT, WAYPOINT_LIMIT).astype(np.float32)
+        return out
 
 
 def future_labels(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -146,6 +243,17 @@ def future_labels(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
                         (yaw[F] - yaw[half]) / max(arc[F] - arc[half], MIN_ARC),
                         yaw[F], arc[F])
     return waypoints.astype(np.float32), valid, curvature.astype(np.float32)
+
+
+def plan_labels(plans: dict[int, np.ndarray], length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Labels from the policy's plans: ``waypoints (L, T_f, 2)`` = the plan made from the frame at step t;
+    a frame without a plan (the terminal one) is all zeros with ``valid`` False."""
+    waypoints = np.zeros((length, S.T_FUTURE, 2), np.float32)
+    valid = np.zeros((length, S.T_FUTURE), bool)
+    for t, wp in plans.items():
+        if t < length:
+            waypoints[t], valid[t] = wp, True
+    return waypoints, valid
 
 
 @dataclass
@@ -184,9 +292,16 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             b["pose"].append(_pose(env.vehicles[a].ego))
             b["step"].append(env.step_count)
 
+    perturber = Perturber(cfg.perturb, spec.perturb_seed)
+    plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     record(obs)
     while env.agents:
-        obs, _, _, _, _ = env.step(policy.act(env, obs))
+        actions = policy.act(env, obs)
+        for a, wp in actions.items():
+            if a in env.vehicles:
+                plans[a][env.step_count] = np.asarray(wp, np.float32).copy()  # the label of the frame just recorded
+        obs, _, _, _, _ = env.step({**actions, **perturber(env.step_count, {a: w for a, w in actions.items()
+                                                                          if a in env.vehicles})})
         record(obs)
     dtypes = {"bev": np.uint8, "rsu_bev": np.uint8, "rsu_pose": np.float32, "rsu_valid": np.uint8,
               "rsu_age": np.float32, "target": np.float32, "command": np.uint8, "speed": np.float32,
@@ -203,6 +318,8 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             parts[key].append(np.asarray(b[key]).astype(dtype))
         parts["vehicle"].append(np.full(n, j, np.int8))
         wps, valid, curv = future_labels(np.asarray(b["pose"], np.float64))
+        if cfg.labels == "plan":
+            wps, valid = plan_labels(plans[a], n)
         parts["waypoints"].append(wps)
         parts["waypoints_valid"].append(valid)
         parts["curvature"].append(curv)
@@ -225,6 +342,8 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
                     "rc": float(route_arrays["rc"][j]), "is": float(route_arrays["is"][j]),
                     "frames": int(route_arrays["length"][j])} for j in range(len(statuses))],
         "rollout_s": time.perf_counter() - t0,
+        "labels": cfg.labels,
+        "perturbed_fraction": perturber.active_steps / max(perturber.steps, 1),
     }
     return EpisodeRecord(spec, frames, route_arrays, meta)
 
@@ -274,8 +393,15 @@ def versions() -> dict[str, str]:
             "highway-env": dist("highway-env"), "numpy": np.__version__, "python": platform.python_version()}
 
 
-def _schema() -> dict:
+def _schema(labels: str) -> dict:
     T, F = S.T_HIST, S.T_FUTURE
+    labels_doc = {
+        "future": "waypoints[k] = world position at t+k+1 in the vehicle's frame at t (x forward, y left); "
+                  "missing steps repeat the last position and are False in waypoints_valid",
+        "plan": "waypoints = the expert's plan from the state at t (10 points 0.2 s apart, ego frame, x forward, "
+                "y left), also while a DART perturbation drove something else; frames without a plan "
+                "(terminal) are zeros, False in waypoints_valid",
+    }[labels]
     ego, rsu = [len(S.EGO_CHANNELS), *S.EGO_GRID.shape], [len(S.RSU_CHANNELS), *S.RSU_GRID.shape]
     return {
         "frames": {"bev": ["uint8", ego], "rsu_bev": ["uint8", rsu], "rsu_pose": ["float32", [3]],
@@ -287,8 +413,7 @@ def _schema() -> dict:
                    "offset": ["int64", []], "length": ["int64", []]},
         "history": T, "future": F, "policy_dt": S.POLICY_DT,
         "curvature_features": list(CURVATURE_FEATURES), "min_arc": MIN_ARC,
-        "labels": "waypoints[k] = world position at t+k+1 in the vehicle's frame at t (x forward, y left); "
-                  "missing steps repeat the last position and are False in waypoints_valid",
+        "labels": labels_doc,
     }
 
 
@@ -377,7 +502,7 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     (root / "config.yaml").write_text(to_yaml(cfg))
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "created": created,
-        "config": to_dict(cfg), "versions": versions(), "schema": _schema(),
+        "config": to_dict(cfg), "versions": versions(), "schema": _schema(cfg.labels),
         "seeds": {"seed": cfg.seed, "derivation": "episode i: SeedSequence([seed, i]).spawn(2) -> "
                   "(env seed, channel sampling rng); scenario = scenarios[i % len(scenarios)]"},
         "scenario_names": list(SCENARIOS), "status_codes": dict(STATUS),

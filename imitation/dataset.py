@@ -34,8 +34,11 @@ speed               float32    [1]         [m/s]
 pose                float64    [3]         privileged world pose (x, y, heading) at t, for diagnostics
 vehicle             int8       []          index i of ``vehicle_i``
 step                int16      []          policy step t
-waypoints           float32    [10, 2]     label: the vehicle's actual positions at t+1..t+10 in its frame at t
-waypoints_valid     bool       [10]        False where t+k is past the vehicle's last step
+waypoints           float32    [10, 2]     label (``labels: plan``, the default): the expert's plan from the
+                                           state at t; (``labels: future``): the vehicle's actual positions
+                                           at t+1..t+10 in its frame at t
+waypoints_valid     bool       [10]        False where there is no label (plan: the terminal frame;
+                                           future: t+k past the vehicle's last step)
 curvature           float32    [4]         ``CURVATURE_FEATURES`` of that future path (K-means input)
 ==================  =========  ==========  =========================================================
 
@@ -50,8 +53,10 @@ fewer than ``min_future`` valid waypoints (default 1: only the terminal frame of
 future at all); pass ``min_future=10`` for complete futures only, or use the mask in the loss.
 
 Crashes: ``routes.status`` flags each vehicle (``episode.json`` holds the same per vehicle plus a
-per-episode ``crashed`` flag). By default the loader keeps only vehicles whose route did not end in a
-crash (``exclude_status=("crashed",)``): an expert that crashed is not a demonstration.
+per-episode ``crashed`` flag). With ``future`` labels the loader by default keeps only vehicles whose route
+did not end in a crash (``exclude_status=("crashed",)``): a crash is not a demonstration. With ``plan``
+labels every route is kept (``exclude_status=()``): the label is the expert's plan from the state reached,
+also the states a DART perturbation drove into, and those before a crash are what the expert would do there.
 """
 
 from __future__ import annotations
@@ -145,10 +150,13 @@ class ExpertDataset(Dataset):
     read from the memory maps on access (each worker process opens its own maps).
     """
 
-    def __init__(self, root: Path | str, exclude_status: Sequence[str] = ("crashed",), min_future: int = 1,
+    def __init__(self, root: Path | str, exclude_status: Sequence[str] | None = None, min_future: int = 1,
                  episodes: Sequence[int] | None = None) -> None:
         self.root = Path(root)
         self.manifest = load_manifest(self.root)
+        self.labels = str(self.manifest.get("config", {}).get("labels", "future"))
+        if exclude_status is None:
+            exclude_status = () if self.labels == "plan" else ("crashed",)
         for s in exclude_status:
             if s not in STATUS:
                 raise ValueError(f"exclude_status: unknown route status {s!r}; choose from: {', '.join(STATUS)}")

@@ -14,25 +14,27 @@ from d2p_rl.envs import POLICIES, V2XParallelEnv
 from d2p_rl.envs.scoring import STATUS
 from d2p_rl.geometry import world_to_frame
 from d2p_rl.imitation import collect as collect_module
-from d2p_rl.imitation.collect import CollectConfig, collect, episode_spec
+from d2p_rl.imitation.collect import CollectConfig, PerturbConfig, Perturber, collect, episode_spec, retime_plan
 from d2p_rl.imitation.dataset import EPISODE_DATA, ExpertDataset, discover_episodes, episode_dir, load_manifest
 
 
 def small_config(**overrides) -> CollectConfig:
     data = {"episodes": 1, "seed": 5, "scenarios": ["vru_emerging", "occluded_crossing"],
             "env": {"n_vehicles": 2, "duration": 3.0}, "latency_ms": [0], "packet_loss": [0.3, 0.3],
-            "pose_noise": [0.4, 0.4]}
+            "pose_noise": [0.4, 0.4], "labels": "future", "perturb": {"prob": 0.0}}
     data.update(overrides)
     return merge_config(CollectConfig, data, origin="test")
 
 
-def replay(cfg: CollectConfig, index: int):
-    """Run episode ``index`` ourselves: per step, each live vehicle's observation and world pose."""
+def replay(cfg: CollectConfig, index: int, plans: dict | None = None):
+    """Run episode ``index`` ourselves: per step, each live vehicle's observation and world pose (and, into
+    ``plans``, the expert's clean plan per (vehicle, step), executed through the episode's perturbations)."""
     spec = episode_spec(cfg, index)
     env = V2XParallelEnv(spec.env, spec.channel)
     policy = POLICIES[cfg.policy]()
     obs, _ = env.reset(seed=spec.env_seed)
     policy.reset(env)
+    perturber = Perturber(cfg.perturb, spec.perturb_seed)
     steps = []
 
     def record(obs):
@@ -43,7 +45,10 @@ def replay(cfg: CollectConfig, index: int):
 
     record(obs)
     while env.agents:
-        obs, _, _, _, _ = env.step(policy.act(env, obs))
+        actions = policy.act(env, obs)
+        if plans is not None:
+            plans.update({(a, env.step_count): np.copy(w) for a, w in actions.items()})
+        obs, _, _, _, _ = env.step(perturber(env.step_count, actions))
         record(obs)
     return steps, {a: v.score.status for a, v in env.vehicles.items()}
 
@@ -247,3 +252,65 @@ def test_killed_run_leaves_no_directory_that_the_loader_would_take(tmp_path):
     shutil.copytree(episode_dir(tmp_path, 0), tmp_path / "episodes" / ".000000.tmp-1")
     shutil.copytree(episode_dir(tmp_path, 0), tmp_path / "episodes" / "000001-partial")
     assert [i for i, _ in discover_episodes(tmp_path)] == [0]
+
+
+def test_plan_labels_are_the_clean_expert_plan_while_perturbations_drive(tmp_path):
+    cfg = small_config(labels="plan", perturb={"prob": 1.0, "segment": 0.4, "speed_scale": [1.3, 1.3],
+                                               "lateral": 0.5}, env={"n_vehicles": 2, "duration": 4.0})
+    collect(cfg, out=tmp_path)
+    plans: dict = {}
+    steps, _ = replay(cfg, 0, plans)
+    ds = ExpertDataset(tmp_path, min_future=0)
+    assert ds.exclude_status == () and ds.labels == "plan"
+    labelled = 0
+    for i in range(len(ds)):
+        item = ds[i]
+        key = (f"vehicle_{int(item['vehicle'])}", int(item["step"]))
+        obs, _ = steps[key[1]][key[0]]
+        assert torch.equal(item["bev"][-1], torch.from_numpy(obs["bev"][-1]))  # the same (perturbed) states
+        if key in plans:
+            labelled += 1
+            assert bool(item["waypoints_valid"].all())
+            np.testing.assert_array_equal(item["waypoints"].numpy(), plans[key])
+        else:  # the terminal frame: no plan was made from it
+            assert not bool(item["waypoints_valid"].any())
+    assert labelled == len(plans) > 0
+    meta = json.loads((episode_dir(tmp_path, 0) / "episode.json").read_text())
+    assert meta["labels"] == "plan" and meta["perturbed_fraction"] == 1.0
+    # the perturbation changed what was driven: the same episode without it reaches other states
+    clean = small_config(labels="plan", env={"n_vehicles": 2, "duration": 4.0})
+    other, _ = replay(clean, 0)
+    assert any(not np.allclose(other[-1][a][1], steps[-1][a][1]) for a in other[-1] if a in steps[-1])
+
+
+def test_retime_plan_scales_progress_along_the_path():
+    wp = np.stack([np.arange(1, 11) * 1.0, np.zeros(10)], axis=1).astype(np.float32)  # 5 m/s straight ahead
+    np.testing.assert_allclose(retime_plan(wp, 0.5)[:, 0], np.arange(1, 11) * 0.5, atol=1e-6)
+    np.testing.assert_allclose(retime_plan(wp, 1.5)[:, 0], np.arange(1, 11) * 1.5, atol=1e-5)  # extended
+    np.testing.assert_allclose(retime_plan(wp, 1.0), wp, atol=1e-6)
+    # a quarter circle keeps its shape: retimed points lie on the same circle
+    theta = np.linspace(0.1, 1.0, 10)
+    arc = np.stack([10 * np.sin(theta), 10 * (1 - np.cos(theta))], axis=1).astype(np.float32)
+    r = np.linalg.norm(retime_plan(arc, 0.7) - np.array([0.0, 10.0]), axis=1)
+    np.testing.assert_allclose(r, 10.0, atol=0.05)
+    stop = np.zeros((10, 2), np.float32)
+    np.testing.assert_array_equal(retime_plan(stop, 1.3), stop)  # a standing plan stays standing
+
+
+def test_perturber_redraws_per_segment_and_is_seeded():
+    cfg = PerturbConfig(prob=1.0, segment=1.0, speed_scale=[1.0, 1.0], lateral=1.0, ramp=1)
+    plan = {"vehicle_0": np.stack([np.arange(1, 11) * 1.0, np.zeros(10)], axis=1).astype(np.float32)}
+    a, b = Perturber(cfg, seed=3), Perturber(cfg, seed=3)
+    shifts = [float(a(t, plan)["vehicle_0"][0, 1]) for t in range(10)]
+    assert shifts == [float(b(t, plan)["vehicle_0"][0, 1]) for t in range(10)]
+    assert len(set(shifts[:5])) == 1 and len(set(shifts[5:])) == 1 and shifts[0] != shifts[5]  # 5 steps = 1 s
+    assert all(abs(s) <= 1.0 for s in shifts)
+    off = Perturber(PerturbConfig(prob=0.0), seed=3)
+    assert off(0, plan)["vehicle_0"] is plan["vehicle_0"]
+
+
+def test_perturbation_needs_plan_labels():
+    with pytest.raises(ConfigError, match="labels=plan"):
+        small_config(labels="future", perturb={"prob": 0.5})
+    with pytest.raises(ValueError, match="labels"):
+        small_config(labels="actual")

@@ -91,7 +91,9 @@ def merge_config(schema: type[T], data: dict | DictConfig | None = None, overrid
         raise _explain(err, base, origin) from None
     for item in parse_overrides(overrides):
         try:
-            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
+            # ``key=`` sets an empty string (``eval_benchmark=`` skips the evaluation), not null
+            dotted = f"{item}''" if item.endswith("=") else item
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([dotted]))
         except OmegaConfBaseException as err:
             raise _explain(err, base, f"override '{item}'") from None
     try:

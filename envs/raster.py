@@ -98,6 +98,33 @@ def decode_velocity(code: np.ndarray | int) -> np.ndarray:
 # Scene description
 
 
+GIVE_WAY_OFFSETS = (0.4, 1.6)  # [m] before the end of a minor approach lane: a double line across it
+
+
+def give_way_lines(network: RoadNetwork) -> list[np.ndarray]:
+    """Give-way markings: a double line across the end of every approach lane with less than the highest
+    approach priority (highway-env's intersection: lanes ``o<c> -> ir<c>``, the vertical roads).
+
+    Right of way is part of any real map (stop / give-way lines, signs); without it a planner cannot tell a
+    major from a minor road in an ego-centred raster, since the four arms look alike after rotation, yet the
+    expert and highway-env's traffic yield by it.
+    """
+    approaches = [lane for _from, tos in network.graph.items() for _to, lanes in tos.items()
+                  if _to.startswith("ir") for lane in lanes]
+    if not approaches:
+        return []
+    top = max(lane.priority for lane in approaches)
+    out = []
+    for lane in approaches:
+        if lane.priority >= top:
+            continue
+        for back in GIVE_WAY_OFFSETS:
+            s = lane.length - back
+            half = 0.5 * lane.width_at(s)
+            out.append(np.array([lane.position(s, -half), lane.position(s, half)], dtype=np.float64))
+    return out
+
+
 @dataclass
 class StaticMap:
     """Everything that does not move, in world (highway-env) coordinates.
@@ -105,7 +132,7 @@ class StaticMap:
     ``lanes[i]`` is the centre polyline ``(K_i, 2)`` of lane ``i`` and ``lane_widths[i]`` its width [m];
     the drivable area is the union of the bands of half a lane width around the centrelines.
     ``lane_lines`` are the polylines of the painted lines (the lane borders highway-env draws, striped or
-    continuous; stripes are drawn as continuous lines). ``buildings`` are simple polygons ``(P, 2)``
+    continuous; stripes are drawn as continuous lines; plus the give-way lines of :func:`give_way_lines`). ``buildings`` are simple polygons ``(P, 2)``
     (any winding, not closed: the last vertex connects to the first); they block every line of sight.
     """
 
@@ -155,6 +182,7 @@ class StaticMap:
                                     dtype=np.float64,
                                 )
                             )
+        lines += give_way_lines(network)
         return cls(lanes=lanes, lane_widths=widths, lane_lines=lines, buildings=list(buildings))
 
     def extent(self) -> tuple[float, float, float, float]:

@@ -2,7 +2,7 @@
 # (configs/collect/default.yaml, collected first unless --data is given), then evaluated in closed loop.
 model: [default]
 data: default
-epochs: 4
+epochs: 5
 batch_size: 64
 val_fraction: 0.1
 val_batches: 40

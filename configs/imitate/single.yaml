@@ -1,7 +1,7 @@
 # The single-agent baseline (no road stream), trained exactly like configs/imitate/default.yaml.
 model: [default, single]
 data: default
-epochs: 4
+epochs: 5
 batch_size: 64
 val_fraction: 0.1
 val_batches: 40

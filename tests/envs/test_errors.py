@@ -64,3 +64,11 @@ def test_bad_rsu_action():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="rsu_0"):
         env.step({"vehicle_0": np.zeros((S.T_FUTURE, 2)), "rsu_0": np.full((8, 8), 2.0)})
+
+
+def test_empty_override_is_an_empty_string():
+    from d2p_rl.imitation.train import ImitateConfig
+
+    assert merge_config(ImitateConfig, {}, ["eval_benchmark="]).eval_benchmark == ""
+    with pytest.raises(ConfigError, match="epochs"):
+        merge_config(ImitateConfig, {}, ["epochs="])

@@ -132,8 +132,9 @@ class StaticMap:
     ``lanes[i]`` is the centre polyline ``(K_i, 2)`` of lane ``i`` and ``lane_widths[i]`` its width [m];
     the drivable area is the union of the bands of half a lane width around the centrelines.
     ``lane_lines`` are the polylines of the painted lines (the lane borders highway-env draws, striped or
-    continuous; stripes are drawn as continuous lines; plus the give-way lines of :func:`give_way_lines`). ``buildings`` are simple polygons ``(P, 2)``
-    (any winding, not closed: the last vertex connects to the first); they block every line of sight.
+    continuous; stripes are drawn as continuous lines; plus the give-way lines of :func:`give_way_lines`).
+    ``buildings`` are simple polygons ``(P, 2)`` (any winding, not closed: the last vertex connects to the
+    first); they block every line of sight.
     """
 
     lanes: list[np.ndarray]

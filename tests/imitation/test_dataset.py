@@ -30,7 +30,8 @@ def dataset_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("expert") / "data"
     cfg = merge_config(CollectConfig, {"episodes": 3, "seed": 2, "scenarios": ["dense_traffic", "unprotected_left"],
                                        "env": {"n_vehicles": 3, "duration": 3.0}, "latency_ms": [200, 400],
-                                       "packet_loss": [0.0, 0.5], "pose_noise": [0.0, 0.6]}, origin="test")
+                                       "packet_loss": [0.0, 0.5], "pose_noise": [0.0, 0.6], "labels": "future",
+                                       "perturb": {"prob": 0.0}}, origin="test")
     collect(cfg, out=root)
     return root
 

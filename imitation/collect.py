@@ -98,6 +98,8 @@ class CollectConfig:
     policy: str = "expert"  # a name in d2p_rl.envs.POLICIES
     labels: str = "plan"  # "plan": the policy's plan at t; "future": the positions actually reached at t+1..t+10
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
+    driver: str = ""  # DAgger: a planner checkpoint that drives while `policy` labels ("" = `policy` drives)
+    driver_mix: float = 0.3  # DAgger: probability that a vehicle's segment (perturb.segment) is driven by `policy`
 
     def __post_init__(self) -> None:
         check_range("episodes", self.episodes, 1)
@@ -115,6 +117,13 @@ class CollectConfig:
         check_range("comm_range", self.comm_range, 0.0)
         check_choice("policy", self.policy, list(POLICIES))
         check_choice("labels", self.labels, list(LABELS))
+        check_range("driver_mix", self.driver_mix, 0.0, 1.0)
+        if self.driver:
+            if self.labels != "plan":
+                raise ConfigError(f"driver={self.driver!r} needs labels=plan: the labels are the policy's plans "
+                                  "from the states the driver reaches")
+            if not Path(self.driver).is_file():
+                raise ConfigError(f"driver={self.driver!r}: checkpoint file not found")
         if self.labels == "future" and self.perturb.prob > 0:
             raise ConfigError("perturb.prob > 0 needs labels=plan: with labels=future the perturbed motion "
                               "would be recorded as the demonstration (set perturb.prob=0 or labels=plan)")
@@ -180,6 +189,41 @@ def retime_plan(waypoints: np.ndarray, scale: float) -> np.ndarray:
             continue
         out[k] = pts[j] + (pts[j + 1] - pts[j]) * (s - arc[j]) / seg[j]
     return out.astype(np.float32)
+
+
+_DRIVERS: dict[str, object] = {}
+
+
+def _driver(path: str):
+    """The DAgger driver of ``path``, loaded once per process."""
+    if path not in _DRIVERS:
+        from d2p_rl.imitation.policy import PlannerPolicy
+
+        _DRIVERS[path] = PlannerPolicy.from_checkpoint(path)
+    return _DRIVERS[path]
+
+
+class DriverMix:
+    """DAgger's mixture (Ross et al., 2011): per vehicle and segment, the labelling policy drives with
+    probability ``mix``, else the learner does; the label is always the labelling policy's plan."""
+
+    def __init__(self, mix: float, segment: float, seed: int) -> None:
+        self.mix = mix
+        self.rng = np.random.default_rng(seed)
+        self.steps_per_segment = max(1, round(segment / S.POLICY_DT))
+        self.expert: dict[str, bool] = {}
+        self.expert_steps = 0
+        self.steps = 0
+
+    def __call__(self, step: int, expert: dict[str, np.ndarray], learner: dict[str, np.ndarray]) -> dict:
+        out = {}
+        for a in sorted(expert):
+            if step % self.steps_per_segment == 0 or a not in self.expert:
+                self.expert[a] = bool(self.rng.random() < self.mix)
+            self.steps += 1
+            self.expert_steps += self.expert[a]
+            out[a] = expert[a] if self.expert[a] or a not in learner else learner[a]
+        return out
 
 
 class Perturber:
@@ -293,6 +337,8 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             b["step"].append(env.step_count)
 
     perturber = Perturber(cfg.perturb, spec.perturb_seed)
+    learner = _driver(cfg.driver) if cfg.driver else None
+    mixer = DriverMix(cfg.driver_mix, cfg.perturb.segment, spec.perturb_seed + 1) if learner is not None else None
     plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     record(obs)
     while env.agents:
@@ -300,8 +346,10 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         for a, wp in actions.items():
             if a in env.vehicles:
                 plans[a][env.step_count] = np.asarray(wp, np.float32).copy()  # the label of the frame just recorded
-        obs, _, _, _, _ = env.step({**actions, **perturber(env.step_count, {a: w for a, w in actions.items()
-                                                                          if a in env.vehicles})})
+        driven = perturber(env.step_count, {a: w for a, w in actions.items() if a in env.vehicles})
+        if mixer is not None:
+            driven = mixer(env.step_count, driven, learner.act(env, obs))
+        obs, _, _, _, _ = env.step({**actions, **driven})
         record(obs)
     dtypes = {"bev": np.uint8, "rsu_bev": np.uint8, "rsu_pose": np.float32, "rsu_valid": np.uint8,
               "rsu_age": np.float32, "target": np.float32, "command": np.uint8, "speed": np.float32,
@@ -344,6 +392,7 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         "rollout_s": time.perf_counter() - t0,
         "labels": cfg.labels,
         "perturbed_fraction": perturber.active_steps / max(perturber.steps, 1),
+        "learner_fraction": 1.0 - mixer.expert_steps / max(mixer.steps, 1) if mixer is not None else 0.0,
     }
     return EpisodeRecord(spec, frames, route_arrays, meta)
 

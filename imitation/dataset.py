@@ -266,7 +266,8 @@ def collate(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
-def split_by_route(dataset: ExpertDataset, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
+def split_by_route(dataset: ExpertDataset | ConcatExpertDataset, val_fraction: float,
+                   seed: int = 0) -> tuple[list[int], list[int]]:
     """Train / validation sample indices of ``dataset``, split by route (episode, vehicle), not by frame.
 
     Consecutive frames of one route are nearly identical, so a frame-level split would leak them into
@@ -276,6 +277,13 @@ def split_by_route(dataset: ExpertDataset, val_fraction: float, seed: int = 0) -
     """
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"val_fraction={val_fraction!r} is out of range; allowed: [0, 1)")
+    if isinstance(dataset, ConcatExpertDataset):  # each part split on its own: a route keeps its side when
+        train, val = [], []                       # datasets are added (DAgger rounds)
+        for k, part in enumerate(dataset.datasets):
+            t, v = split_by_route(part, val_fraction, seed)
+            train += [i + int(dataset._starts[k]) for i in t]
+            val += [i + int(dataset._starts[k]) for i in v]
+        return train, val
     ids = dataset.route_ids.numpy()
     routes = np.unique(ids)
     n_val = int(round(val_fraction * len(routes)))
@@ -284,3 +292,55 @@ def split_by_route(dataset: ExpertDataset, val_fraction: float, seed: int = 0) -
     val_routes = np.random.default_rng(seed).permutation(routes)[:n_val]
     is_val = np.isin(ids, val_routes)
     return np.nonzero(~is_val)[0].tolist(), np.nonzero(is_val)[0].tolist()
+
+
+ROUTE_BLOCK = 10**9  # route ids of the k-th dataset of a ConcatExpertDataset are offset by k * ROUTE_BLOCK
+
+
+class ConcatExpertDataset(Dataset):
+    """Several expert datasets as one (e.g. the expert's and DAgger rounds'), with the interface of
+    :class:`ExpertDataset` that training uses: ``route_ids`` (offset per dataset so routes stay distinct),
+    ``scenario``, ``scenario_names``, ``column`` and items whose ``route_id`` carries the offset."""
+
+    def __init__(self, datasets: Sequence[ExpertDataset]) -> None:
+        if not datasets:
+            raise ValueError("ConcatExpertDataset needs at least one dataset")
+        names = datasets[0].scenario_names
+        for d in datasets[1:]:
+            if d.scenario_names != names:
+                raise ValueError(f"{d.root}: scenario names {d.scenario_names} differ from {datasets[0].root}: {names}")
+        self.datasets = list(datasets)
+        self.scenario_names = list(names)
+        self.manifest = datasets[0].manifest
+        self._starts = np.cumsum([0] + [len(d) for d in datasets])
+        self.route_ids = torch.cat([d.route_ids + k * ROUTE_BLOCK for k, d in enumerate(datasets)])
+        self.scenario = torch.cat([d.scenario for d in datasets])
+        self.episode = torch.cat([d.episode for d in datasets])
+        self.vehicle = torch.cat([d.vehicle for d in datasets])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def _locate(self, i: int) -> tuple[int, int]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for a dataset of {len(self)} samples")
+        i %= len(self)
+        k = int(np.searchsorted(self._starts, i, side="right") - 1)
+        return k, i - int(self._starts[k])
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        k, j = self._locate(int(i))
+        item = self.datasets[k][j]
+        item["route_id"] = item["route_id"] + k * ROUTE_BLOCK
+        return item
+
+    def column(self, key: str, indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+        idx = np.arange(len(self)) if indices is None else np.asarray(indices, dtype=np.int64)
+        which = np.searchsorted(self._starts, idx, side="right") - 1
+        parts: list[np.ndarray | None] = [None] * len(idx)
+        for k in np.unique(which):
+            sel = np.nonzero(which == k)[0]
+            values = self.datasets[int(k)].column(key, idx[sel] - self._starts[k])
+            for j, v in zip(sel, values):
+                parts[j] = v
+        return np.stack(parts) if parts else np.zeros((0,))

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
 from d2p_rl.config import check_choice, check_range, load_config, to_dict, to_yaml
-from d2p_rl.imitation.dataset import ExpertDataset, collate, split_by_route
+from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, collate, split_by_route
 from d2p_rl.imitation.losses import (
     ade_fde,
     balance_loss,
@@ -96,6 +96,29 @@ class StageTwoConfig:
 
 
 @dataclass
+class DaggerConfig:
+    """DAgger rounds after the main training (Ross et al., 2011): the current ``best.pt`` drives (mixed with the
+    expert per segment), the expert labels the states it reaches, and training continues on every dataset so
+    far. Behaviour cloning alone never sees the states its own mistakes lead to (approaching a conflict too
+    fast); these rounds put them, with the expert's braking labels, into the data."""
+
+    rounds: int = 0  # 0 = plain behaviour cloning
+    episodes: int = 80  # per round
+    mix: float = 0.3  # probability that the expert drives a vehicle's 2 s segment instead of the planner
+    seed: int = 1000  # collection seed of round r: seed + r (the expert dataset's is its own config's)
+    epochs: int = 2  # training epochs per round, over the union of the datasets
+    lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
+
+    def __post_init__(self) -> None:
+        check_range("dagger.rounds", self.rounds, 0, 10)
+        check_range("dagger.episodes", self.episodes, 1)
+        check_range("dagger.mix", self.mix, 0.0, 1.0)
+        check_range("dagger.seed", self.seed, 0)
+        check_range("dagger.epochs", self.epochs, 1)
+        check_range("dagger.lr_scale", self.lr_scale, 0.0)
+
+
+@dataclass
 class ImitateConfig:
     """``d2p-rl imitate``: what to train on, the model, optimisation and the closing evaluation."""
 
@@ -118,6 +141,7 @@ class ImitateConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     stage2: StageTwoConfig = field(default_factory=StageTwoConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     eval_config: str = "default"  # configs/evaluate config for the closing closed-loop evaluation
     eval_benchmark: str = "default"  # its benchmark ("" skips the evaluation)
     eval_workers: int = 2
@@ -361,12 +385,74 @@ def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig
 
 def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None = None,
             resume: Path | str | None = None) -> dict:
-    """Train a planner by imitation; see the module docstring. Returns the run summary."""
+    """Train a planner by imitation; see the module docstring. Returns the run summary.
+
+    With ``dagger.rounds = R > 0`` the main training runs in ``RUN/round_0``; round ``r`` collects
+    ``RUN/dagger_r`` with ``round_{r-1}/best.pt`` driving and trains from that checkpoint on every dataset so
+    far, the last round in ``RUN`` itself (so ``RUN/best.pt`` is the final planner). ``--resume`` skips
+    finished rounds (those with a ``summary.json``) and continues the interrupted one.
+    """
     if resume is not None:
         out = Path(resume)
-        if not (out / "last.pt").is_file():
+        if not (out / "last.pt").is_file() and not (out / "round_0").is_dir():
             raise CheckpointError(f"--resume {out}: no last.pt there")
     out = Path(out) if out is not None else _default_out()
+    rounds = cfg.dagger.rounds
+    if rounds == 0:
+        return _fit(cfg, out, data, resume is not None)
+    main = int(os.environ.get("RANK", "0")) == 0
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(to_yaml(cfg))
+    roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main)]
+    init: Path | None = None
+    summary: dict = {}
+    for r in range(rounds + 1):
+        rdir = out if r == rounds else out / f"round_{r}"
+        if r > 0:
+            roots.append(_dagger_data(cfg, out, r, init, main))
+        if r < rounds and (rdir / "summary.json").is_file():
+            init = rdir / "best.pt"  # a finished round of a resumed run
+            continue
+        rcfg = cfg if r == 0 else _round_config(cfg)
+        summary = _fit(rcfg, rdir, roots, resume is not None and (rdir / "last.pt").is_file(), init=init,
+                       final=r == rounds, run_cfg=cfg if r == rounds else None)
+        init = rdir / "best.pt"
+    summary["dagger"] = {"rounds": rounds, "datasets": [str(p) for p in roots]}
+    if main:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def _round_config(cfg: ImitateConfig) -> ImitateConfig:
+    """A DAgger round's training: ``dagger.epochs`` at ``optim.lr * dagger.lr_scale``, no stage 2."""
+    import dataclasses
+
+    optim = dataclasses.replace(cfg.optim, lr=cfg.optim.lr * cfg.dagger.lr_scale,
+                                warmup_steps=min(cfg.optim.warmup_steps, 50))
+    return dataclasses.replace(cfg, epochs=cfg.dagger.epochs, max_steps=0, optim=optim,
+                               stage2=StageTwoConfig(epochs=0))
+
+
+def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool) -> Path:
+    """Round ``r``'s dataset: the expert dataset's config, ``driver`` at the wheel, no DART perturbation."""
+    root = out / f"dagger_{r}"
+    if main:
+        from d2p_rl.imitation.collect import CollectConfig, collect
+
+        ccfg = load_config(CollectConfig, "collect", cfg.data, [
+            *cfg.data_overrides, f"episodes={cfg.dagger.episodes}", f"seed={cfg.dagger.seed + r}",
+            f"driver={driver}", f"driver_mix={cfg.dagger.mix}", "labels=plan", "perturb.prob=0.0"])
+        collect(ccfg, out=root, resume=(root / "manifest.json").is_file())
+    if dist.is_initialized():
+        dist.barrier()
+    return root
+
+
+def _fit(cfg: ImitateConfig, out: Path, data: Path | str | list[Path] | None, resume: bool,
+         init: Path | None = None, final: bool = True, run_cfg: ImitateConfig | None = None) -> dict:
+    """One training run into ``out`` on ``data`` (one dataset, several, or None = collect ``cfg.data``);
+    ``init`` warm-starts the weights and K-means centres from a checkpoint; ``final`` adds the
+    specialisation report and the closed-loop evaluation."""
     device = _device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -375,13 +461,18 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
         raise ValueError(f"batch_size={cfg.batch_size} must be divisible by the {ddp.world} DDP processes")
     if ddp.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.yaml").write_text(to_yaml(cfg))
+        (out / "config.yaml").write_text(to_yaml(run_cfg or cfg))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
 
     # data -------------------------------------------------------------------------------------------
-    root = _ensure_data(cfg, out, Path(data) if data is not None else None, ddp.main)
-    dataset = ExpertDataset(root, min_future=cfg.min_future)
+    if isinstance(data, list):
+        roots = data
+    else:
+        roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, ddp.main)]
+    parts = [ExpertDataset(r, min_future=cfg.min_future) for r in roots]
+    dataset = parts[0] if len(parts) == 1 else ConcatExpertDataset(parts)
+    root = roots[0] if len(roots) == 1 else ", ".join(str(r) for r in roots)
     if len(dataset) == 0:
         raise ValueError(f"dataset {root} has no usable samples")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
@@ -391,11 +482,15 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     mcfg = planner_config(cfg)
     planner = build_planner(mcfg).to(device)
     start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
-    ckpt = load_checkpoint(out / "last.pt") if resume is not None else None
+    ckpt = load_checkpoint(out / "last.pt") if resume else None
     if ckpt is not None:
         load_state_strict(planner, ckpt["model"], what=str(out / "last.pt"))
         centres, scale = ckpt["kmeans_centres"], ckpt["kmeans_scale"]
         start_step, start_epoch, stage, best_ade = ckpt["step"], ckpt["epoch"], ckpt["stage"], ckpt["best_ade"]
+    elif init is not None:  # a DAgger round: the previous round's weights and maneuver clusters
+        start = load_checkpoint(init)
+        load_state_strict(planner, start["model"], what=str(init))
+        centres, scale = start["kmeans_centres"], start["kmeans_scale"]
     else:
         feats = dataset.column("curvature", train_idx).astype(np.float64)
         c, s = fit_maneuver_clusters(feats, cfg.loss.n_clusters, cfg.seed)
@@ -505,9 +600,9 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
                "train_samples_per_s": samples_seen / max(time.perf_counter() - t_start, 1e-9)}
     if ddp.main:
         summary.update({k: v for k, v in last_val.items() if k.startswith("val/")})
-        if (out / "best.pt").is_file():
+        if final and (out / "best.pt").is_file():
             summary["specialisation"] = specialisation_report(out, last_val, n_experts)
-        if cfg.eval_benchmark and (out / "best.pt").is_file():
+        if final and cfg.eval_benchmark and (out / "best.pt").is_file():
             summary["eval"] = closed_loop_eval(cfg, out / "best.pt", out / "eval")
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if dist.is_initialized():

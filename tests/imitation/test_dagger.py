@@ -1,0 +1,131 @@
+"""DAgger: the learner drives, the expert labels; several datasets train as one; rounds resume."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from d2p_rl.checkpoint import load_checkpoint, save_checkpoint
+from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
+from d2p_rl.envs import POLICIES, V2XParallelEnv
+from d2p_rl.imitation.collect import CollectConfig, DriverMix, collect, episode_spec
+from d2p_rl.imitation.dataset import ROUTE_BLOCK, ConcatExpertDataset, ExpertDataset, split_by_route
+from d2p_rl.imitation.policy import PlannerPolicy
+from d2p_rl.imitation.train import ImitateConfig, imitate
+from d2p_rl.model import build_planner, load_planner_config
+
+
+@pytest.fixture(scope="module")
+def driver(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("driver") / "planner.pt"
+    mcfg = load_planner_config("tiny")
+    save_checkpoint(path, {"model": build_planner(mcfg).state_dict(), "model_config": to_dict(mcfg)})
+    return path
+
+
+def _dagger_cfg(driver, **kw) -> CollectConfig:
+    data = {"episodes": 1, "seed": 3, "scenarios": ["occluded_crossing"], "env": {"n_vehicles": 2, "duration": 3.0},
+            "latency_ms": [0], "packet_loss": [0.0, 0.0], "pose_noise": [0.0, 0.0], "perturb": {"prob": 0.0},
+            "driver": str(driver), "driver_mix": 0.5}
+    data.update(kw)
+    return merge_config(CollectConfig, data, origin="test")
+
+
+def test_driver_mix_is_seeded_and_segment_constant():
+    expert = {"vehicle_0": np.zeros((10, 2), np.float32), "vehicle_1": np.zeros((10, 2), np.float32)}
+    learner = {a: np.ones((10, 2), np.float32) for a in expert}
+    a, b = DriverMix(0.5, 1.0, seed=7), DriverMix(0.5, 1.0, seed=7)
+    def run(mix: DriverMix) -> list[list[float]]:
+        return [[float(w[0, 0]) for w in mix(t, expert, learner).values()] for t in range(20)]
+
+    picks = run(a)
+    assert picks == run(b)
+    for seg in range(4):  # 1 s = 5 policy steps: one driver per vehicle per segment
+        assert all(picks[seg * 5 + k] == picks[seg * 5] for k in range(5))
+    assert {p for row in picks for p in row} == {0.0, 1.0}
+    assert all(float(DriverMix(1.0, 1.0, 0)(0, expert, learner)[v][0, 0]) == 0.0 for v in expert)
+    assert all(float(DriverMix(0.0, 1.0, 0)(0, expert, learner)[v][0, 0]) == 1.0 for v in expert)
+
+
+def test_learner_drives_and_expert_plans_are_the_labels(driver, tmp_path):
+    cfg = _dagger_cfg(driver, driver_mix=0.0)  # the learner drives every step
+    collect(cfg, out=tmp_path)
+    # replay: the learner's plans are executed, the expert's are recorded
+    spec = episode_spec(cfg, 0)
+    env = V2XParallelEnv(spec.env, spec.channel)
+    expert, learner = POLICIES["expert"](), PlannerPolicy.from_checkpoint(driver)
+    obs, _ = env.reset(seed=spec.env_seed)
+    labels = {}
+    while env.agents:
+        plans = expert.act(env, obs)
+        labels.update({(a, env.step_count): w for a, w in plans.items()})
+        obs, *_ = env.step(learner.act(env, obs))
+    ds = ExpertDataset(tmp_path, min_future=1)
+    assert len(ds) == len(labels)
+    for i in range(len(ds)):
+        item = ds[i]
+        key = (f"vehicle_{int(item['vehicle'])}", int(item["step"]))
+        np.testing.assert_array_equal(item["waypoints"].numpy(), labels[key])
+    meta = json.loads(next((tmp_path / "episodes").glob("*/episode.json")).read_text())
+    assert meta["learner_fraction"] == 1.0
+
+
+def test_driver_needs_plan_labels_and_an_existing_checkpoint(driver, tmp_path):
+    with pytest.raises(ConfigError, match="labels=plan"):
+        _dagger_cfg(driver, labels="future")
+    with pytest.raises(ConfigError, match="not found"):
+        _dagger_cfg(tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="driver_mix"):
+        _dagger_cfg(driver, driver_mix=1.5)
+
+
+def test_concat_dataset_keeps_routes_distinct_and_splits_per_part(tmp_path):
+    smoke = load_config(CollectConfig, "collect", "smoke")
+    collect(smoke, out=tmp_path / "a")
+    collect(merge_config(CollectConfig, {**to_dict(smoke), "seed": 9}), out=tmp_path / "b")
+    a, b = ExpertDataset(tmp_path / "a"), ExpertDataset(tmp_path / "b")
+    both = ConcatExpertDataset([a, b])
+    assert len(both) == len(a) + len(b)
+    assert set(both.route_ids[:len(a)].tolist()) == set(a.route_ids.tolist())
+    assert set(both.route_ids[len(a):].tolist()) == {r + ROUTE_BLOCK for r in b.route_ids.tolist()}
+    j = len(a) + 3
+    item = both[j]
+    assert int(item["route_id"]) == int(b[3]["route_id"]) + ROUTE_BLOCK
+    assert torch.equal(item["bev"], b[3]["bev"])
+    np.testing.assert_array_equal(both.column("curvature", [1, j]), np.stack([a.column("curvature", [1])[0],
+                                                                               b.column("curvature", [3])[0]]))
+    train_a, val_a = split_by_route(a, 0.3, seed=0)
+    train, val = split_by_route(both, 0.3, seed=0)
+    assert [i for i in val if i < len(a)] == val_a and [i for i in train if i < len(a)] == train_a  # stable
+    assert set(train).isdisjoint(val) and len(train) + len(val) == len(both)
+    with pytest.raises(IndexError):
+        both[len(both)]
+
+
+def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
+    base = {"model": ["tiny"], "data": "smoke", "epochs": 1, "batch_size": 8, "val_fraction": 0.3, "log_every": 1,
+            "eval_benchmark": "", "loss": {"router_anneal_steps": 10}, "checkpoint_every": 1000,
+            "dagger": {"rounds": 1, "episodes": 2, "epochs": 1}}
+    cfg = merge_config(ImitateConfig, base)
+    summary = imitate(cfg, out=tmp_path)
+    for f in ("round_0/best.pt", "round_0/summary.json", "dagger_1/manifest.json", "best.pt", "last.pt",
+              "metrics.csv", "summary.json", "config.yaml"):
+        assert (tmp_path / f).is_file(), f
+    assert summary["dagger"]["datasets"] == [str(tmp_path / "data"), str(tmp_path / "dagger_1")]
+    manifest = json.loads((tmp_path / "dagger_1" / "manifest.json").read_text())
+    assert manifest["config"]["driver"] == str(tmp_path / "round_0" / "best.pt")
+    r0, final = load_checkpoint(tmp_path / "round_0" / "best.pt"), load_checkpoint(tmp_path / "last.pt")
+    assert torch.equal(r0["kmeans_centres"], final["kmeans_centres"])  # the round kept the maneuver clusters
+    n_union = len(ExpertDataset(tmp_path / "data")) + len(ExpertDataset(tmp_path / "dagger_1"))
+    assert summary["train_samples"] + summary["val_samples"] == n_union
+    assert merge_config(ImitateConfig, {}, []).dagger.rounds >= 0
+    assert "dagger" in (tmp_path / "config.yaml").read_text()  # the run's config, not the round's
+    # resume after the final round was lost: round 0 and the DAgger data are kept, the round redone
+    mtime = (tmp_path / "round_0" / "best.pt").stat().st_mtime_ns
+    for f in ("last.pt", "best.pt", "summary.json"):
+        (tmp_path / f).unlink()
+    again = imitate(cfg, resume=tmp_path)
+    assert (tmp_path / "round_0" / "best.pt").stat().st_mtime_ns == mtime
+    assert (tmp_path / "best.pt").is_file() and again["train_samples"] == summary["train_samples"]

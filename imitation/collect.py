@@ -22,8 +22,10 @@ import platform
 import shutil
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import tensordict
@@ -169,25 +171,20 @@ def retime_plan(waypoints: np.ndarray, scale: float) -> np.ndarray:
     """The same path driven ``scale`` times as fast: waypoint k moves to arc length ``scale * s_k``.
 
     ``waypoints`` (T_f, 2) in the ego frame; the path starts at the origin. Beyond the plan's end the path
-    is extended along its last segment (a plan that stops stays stopped: its arc lengths are ~0)."""
+    is extended along its last segment that moves (a plan that stops stays stopped: its arc lengths are ~0)."""
     pts = np.concatenate([np.zeros((1, 2)), np.asarray(waypoints, np.float64)])  # (T_f + 1, 2)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])  # (T_f + 1,)
-    target = scale * arc[1:]
-    out = np.empty_like(pts[1:])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)  # (T_f,)
     moving = np.nonzero(seg > 1e-6)[0]
-    for k, s in enumerate(target):
-        if not len(moving):
-            out[k] = pts[k + 1]
-            continue
-        j = int(np.searchsorted(arc, s, side="right") - 1)
-        j = min(max(j, 0), len(seg) - 1)
-        if s >= arc[-1]:  # extrapolate along the last segment that moves
-            j = int(moving[-1])
-        if seg[j] <= 1e-6:
-            out[k] = pts[j + 1]
-            continue
-        out[k] = pts[j] + (pts[j + 1] - pts[j]) * (s - arc[j]) / seg[j]
+    if not len(moving):
+        return pts[1:].astype(np.float32)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])  # (T_f + 1,), non-decreasing; equal values = equal points
+    target = scale * arc[1:]  # (T_f,)
+    out = np.stack([np.interp(target, arc, pts[:, 0]), np.interp(target, arc, pts[:, 1])], axis=1)  # (T_f, 2)
+    beyond = target > arc[-1]
+    if beyond.any():
+        j = int(moving[-1])
+        direction = (pts[j + 1] - pts[j]) / seg[j]
+        out[beyond] = pts[-1] + (target[beyond] - arc[-1])[:, None] * direction
     return out.astype(np.float32)
 
 
@@ -203,27 +200,46 @@ def _driver(path: str):
     return _DRIVERS[path]
 
 
+class SegmentDraws:
+    """A value drawn per vehicle at the start of every ``segment`` seconds and held in between: the schedule
+    shared by DART perturbations and DAgger's choice of driver."""
+
+    def __init__(self, segment: float, seed: int, draw: Callable[[np.random.Generator], Any]) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.steps_per_segment = max(1, round(segment / S.POLICY_DT))
+        self.draw = draw
+        self.current: dict[str, Any] = {}
+
+    def __call__(self, step: int, agent: str) -> Any:
+        if step % self.steps_per_segment == 0 or agent not in self.current:
+            self.current[agent] = self.draw(self.rng)
+        return self.current[agent]
+
+
 class DriverMix:
     """DAgger's mixture (Ross et al., 2011): per vehicle and segment, the labelling policy drives with
     probability ``mix``, else the learner does; the label is always the labelling policy's plan."""
 
     def __init__(self, mix: float, segment: float, seed: int) -> None:
-        self.mix = mix
-        self.rng = np.random.default_rng(seed)
-        self.steps_per_segment = max(1, round(segment / S.POLICY_DT))
-        self.expert: dict[str, bool] = {}
+        self.draws = SegmentDraws(segment, seed, lambda rng: bool(rng.random() < mix))
         self.expert_steps = 0
         self.steps = 0
 
-    def __call__(self, step: int, expert: dict[str, np.ndarray], learner: dict[str, np.ndarray]) -> dict:
-        out = {}
-        for a in sorted(expert):
-            if step % self.steps_per_segment == 0 or a not in self.expert:
-                self.expert[a] = bool(self.rng.random() < self.mix)
+    def learner_agents(self, step: int, agents) -> list[str]:
+        """The vehicles among ``agents`` the learner drives at policy step ``step`` (only these need its plan)."""
+        out = []
+        for a in sorted(agents):
+            expert = self.draws(step, a)
             self.steps += 1
-            self.expert_steps += self.expert[a]
-            out[a] = expert[a] if self.expert[a] or a not in learner else learner[a]
+            self.expert_steps += expert
+            if not expert:
+                out.append(a)
         return out
+
+    def __call__(self, step: int, expert: dict[str, np.ndarray], learner: dict[str, np.ndarray]) -> dict:
+        """The plans to execute: the learner's for the vehicles it drives now, the expert's for the others."""
+        chosen = set(self.learner_agents(step, expert))
+        return {a: learner[a] if a in chosen and a in learner else expert[a] for a in sorted(expert)}
 
 
 class Perturber:
@@ -231,33 +247,29 @@ class Perturber:
 
     def __init__(self, cfg: PerturbConfig, seed: int) -> None:
         self.cfg = cfg
-        self.rng = np.random.default_rng(seed)
-        self.steps_per_segment = max(1, round(cfg.segment / S.POLICY_DT))
-        self.state: dict[str, tuple[bool, float, float]] = {}
+        self.draws = SegmentDraws(cfg.segment, seed, self._draw)
+        self.ramp = np.minimum(1.0, np.arange(1, S.T_FUTURE + 1) / cfg.ramp)  # (T_f,)
         self.active_steps = 0
         self.steps = 0
 
-    def _draw(self) -> tuple[bool, float, float]:
-        active = bool(self.rng.random() < self.cfg.prob)
-        scale = float(self.rng.uniform(*self.cfg.speed_scale))
-        lateral = float(self.rng.uniform(-self.cfg.lateral, self.cfg.lateral))
+    def _draw(self, rng: np.random.Generator) -> tuple[bool, float, float]:
+        active = bool(rng.random() < self.cfg.prob)
+        scale = float(rng.uniform(*self.cfg.speed_scale))
+        lateral = float(rng.uniform(-self.cfg.lateral, self.cfg.lateral))
         return active, scale, lateral
 
     def __call__(self, step: int, plans: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The plans to execute at policy step ``step`` (the inputs are left untouched)."""
         out = {}
-        ramp = np.minimum(1.0, np.arange(1, S.T_FUTURE + 1) / self.cfg.ramp)  # (T_f,)
         for a in sorted(plans):
-            if step % self.steps_per_segment == 0 or a not in self.state:
-                self.state[a] = self._draw()
-            active, scale, lateral = self.state[a]
+            active, scale, lateral = self.draws(step, a)
             self.steps += 1
-            if not active or self.cfg.prob == 0.0:
+            if not active:
                 out[a] = plans[a]
                 continue
             self.active_steps += 1
             wp = retime_plan(plans[a], scale)
-            wp[:, 1] += lateral * ramp
+            wp[:, 1] += lateral * self.ramp
             out[a] = np.clip(wp, -WAYPOINT_LIMIT, WAYPOINT_LIMIT).astype(np.float32)
         return out
 
@@ -347,8 +359,10 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             if a in env.vehicles:
                 plans[a][env.step_count] = np.asarray(wp, np.float32).copy()  # the label of the frame just recorded
         driven = perturber(env.step_count, {a: w for a, w in actions.items() if a in env.vehicles})
-        if mixer is not None:
-            driven = mixer(env.step_count, driven, learner.act(env, obs))
+        if mixer is not None:  # the learner plans only for the vehicles it drives this step
+            learning = mixer.learner_agents(env.step_count, driven)
+            if learning:
+                driven.update(learner.act(env, {a: obs[a] for a in learning}))
         obs, _, _, _, _ = env.step({**actions, **driven})
         record(obs)
     dtypes = {"bev": np.uint8, "rsu_bev": np.uint8, "rsu_pose": np.float32, "rsu_valid": np.uint8,

@@ -21,7 +21,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -397,13 +397,13 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
         if not (out / "last.pt").is_file() and not (out / "round_0").is_dir():
             raise CheckpointError(f"--resume {out}: no last.pt there")
     out = Path(out) if out is not None else _default_out()
+    main = init_distributed(_device(cfg.device)).main  # joined before collecting: the ranks wait for rank 0
+    roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main)]
     rounds = cfg.dagger.rounds
     if rounds == 0:
-        return _fit(cfg, out, data, resume is not None)
-    main = int(os.environ.get("RANK", "0")) == 0
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(to_yaml(cfg))
-    roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main)]
+        return _fit(cfg, out, roots, resume is not None)
+    if main:
+        (out / "config.yaml").write_text(to_yaml(cfg))
     init: Path | None = None
     summary: dict = {}
     for r in range(rounds + 1):
@@ -425,11 +425,9 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
 
 def _round_config(cfg: ImitateConfig) -> ImitateConfig:
     """A DAgger round's training: ``dagger.epochs`` at ``optim.lr * dagger.lr_scale``, no stage 2."""
-    import dataclasses
-
-    optim = dataclasses.replace(cfg.optim, lr=cfg.optim.lr * cfg.dagger.lr_scale,
+    optim = replace(cfg.optim, lr=cfg.optim.lr * cfg.dagger.lr_scale,
                                 warmup_steps=min(cfg.optim.warmup_steps, 50))
-    return dataclasses.replace(cfg, epochs=cfg.dagger.epochs, max_steps=0, optim=optim,
+    return replace(cfg, epochs=cfg.dagger.epochs, max_steps=0, optim=optim,
                                stage2=StageTwoConfig(epochs=0))
 
 
@@ -448,11 +446,11 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
     return root
 
 
-def _fit(cfg: ImitateConfig, out: Path, data: Path | str | list[Path] | None, resume: bool,
-         init: Path | None = None, final: bool = True, run_cfg: ImitateConfig | None = None) -> dict:
-    """One training run into ``out`` on ``data`` (one dataset, several, or None = collect ``cfg.data``);
-    ``init`` warm-starts the weights and K-means centres from a checkpoint; ``final`` adds the
-    specialisation report and the closed-loop evaluation."""
+def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: Path | None = None,
+         final: bool = True, run_cfg: ImitateConfig | None = None) -> dict:
+    """One training run into ``out`` on the datasets ``roots`` (trained as one); ``init`` warm-starts the
+    weights and K-means centres from a checkpoint; ``final`` adds the specialisation report and the
+    closed-loop evaluation."""
     device = _device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -466,15 +464,10 @@ def _fit(cfg: ImitateConfig, out: Path, data: Path | str | list[Path] | None, re
     np.random.seed(cfg.seed)
 
     # data -------------------------------------------------------------------------------------------
-    if isinstance(data, list):
-        roots = data
-    else:
-        roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, ddp.main)]
     parts = [ExpertDataset(r, min_future=cfg.min_future) for r in roots]
     dataset = parts[0] if len(parts) == 1 else ConcatExpertDataset(parts)
-    root = roots[0] if len(roots) == 1 else ", ".join(str(r) for r in roots)
     if len(dataset) == 0:
-        raise ValueError(f"dataset {root} has no usable samples")
+        raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
 

@@ -17,12 +17,14 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import json
+import multiprocessing as mp
 import os
 import platform
 import shutil
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -102,6 +104,8 @@ class CollectConfig:
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
     driver: str = ""  # DAgger: a planner checkpoint that drives while `policy` labels ("" = `policy` drives)
     driver_mix: float = 0.3  # DAgger: probability that a vehicle's segment (perturb.segment) is driven by `policy`
+    workers: int = 1  # episodes rolled out in parallel by this many spawned processes (1 thread each); the data
+    # does not depend on it: episode i is a function of (seed, i)
 
     def __post_init__(self) -> None:
         check_range("episodes", self.episodes, 1)
@@ -120,6 +124,7 @@ class CollectConfig:
         check_choice("policy", self.policy, list(POLICIES))
         check_choice("labels", self.labels, list(LABELS))
         check_range("driver_mix", self.driver_mix, 0.0, 1.0)
+        check_range("workers", self.workers, 1, 64)
         if self.driver:
             if self.labels != "plan":
                 raise ConfigError(f"driver={self.driver!r} needs labels=plan: the labels are the policy's plans "
@@ -531,11 +536,38 @@ def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
     """Resuming must not mix episodes of two configurations: everything but ``episodes`` must match."""
     old = _flatten(manifest["config"])
     new = _flatten(json.loads(json.dumps(to_dict(cfg))))
-    diff = sorted(k for k in set(old) | set(new) if k != "episodes" and old.get(k) != new.get(k))
+    free = {"episodes", "workers"}  # neither shapes an episode
+    diff = sorted(k for k in set(old) | set(new) if k not in free and old.get(k) != new.get(k))
     if diff:
         details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff)
         raise ConfigError(f"--resume: the config differs from the one {root} was collected with ({details}); "
-                          "only 'episodes' may change")
+                          "only 'episodes' and 'workers' may change")
+
+
+def _collect_episode(cfg: CollectConfig, root: Path, index: int) -> dict:
+    return write_episode(root, rollout_episode(cfg, index))
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)  # one env (and DAgger planner) per core
+
+
+def _collected(cfg: CollectConfig, root: Path, todo: list[int]) -> Iterator[dict]:
+    """The metadata of episodes ``todo`` as each is written: here in order, or by ``cfg.workers`` spawned
+    processes in completion order. Stopping early (Ctrl-C) cancels the episodes not started; each written
+    episode is complete (atomic rename), a killed one is a temporary directory that ``--resume`` redoes."""
+    if cfg.workers == 1 or len(todo) <= 1:
+        for i in todo:
+            yield _collect_episode(cfg, root, i)
+        return
+    pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=mp.get_context("spawn"),
+                               initializer=_worker_init)
+    try:
+        futures = [pool.submit(_collect_episode, cfg, root, i) for i in todo]
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _default_out() -> Path:
@@ -585,9 +617,8 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     t0 = time.perf_counter()
     new_samples = 0
     with tqdm(total=len(todo), desc="collect", unit="ep") as bar:
-        for i in todo:
-            meta = write_episode(root, rollout_episode(cfg, i))
-            episodes[i] = meta
+        for meta in _collected(cfg, root, todo):
+            episodes[meta["index"]] = meta
             save()
             new_samples += meta["frames"]
             bar.set_postfix(samples=new_samples, samples_s=f"{new_samples / (time.perf_counter() - t0):.0f}")

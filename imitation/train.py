@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -30,6 +31,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
@@ -133,7 +135,9 @@ class ImitateConfig:
     val_batches: int = 0  # limit validation to this many batches (0 = the whole split)
     min_future: int = 1  # samples need at least this many valid future waypoints
     seed: int = 0
-    num_workers: int = 0  # DataLoader worker processes
+    num_workers: int = 0  # DataLoader worker processes that load the next batches while the model trains
+    precision: str = "fp32"  # "fp32" or "bf16": autocast of the training forward (the planning head stays fp32)
+    rsu_dropout: float = 0.0  # probability that a training sample loses its whole RSU stream (rsu_valid := 0)
     device: str = "auto"  # "auto", "cpu" or "cuda"
     threads: int = 0  # torch intra-op threads (0 = torch's default)
     log_every: int = 10  # [steps] metrics rows
@@ -152,6 +156,9 @@ class ImitateConfig:
         check_range("batch_size", self.batch_size, 1)
         check_range("val_fraction", self.val_fraction, 0.0, 0.9)
         check_choice("device", self.device, ["auto", "cpu", "cuda"])
+        check_range("num_workers", self.num_workers, 0)
+        check_choice("precision", self.precision, ["fp32", "bf16"])
+        check_range("rsu_dropout", self.rsu_dropout, 0.0, 1.0)
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
 
@@ -219,6 +226,22 @@ def make_optimizer(params: list[nn.Parameter], cfg: OptimConfig, lr: float, tota
     return opt, sched
 
 
+def batch_loader(dataset: Dataset, index_batches: list[np.ndarray], num_workers: int) -> Iterable[dict]:
+    """The collated batches of ``index_batches``, in order. With ``num_workers`` > 0 a DataLoader loads
+    the next ones in worker processes while the model trains (the order, hence the run, is unchanged)."""
+    lists = [[int(i) for i in b] for b in index_batches]
+    if num_workers == 0 or not lists:
+        return (collate([dataset[i] for i in b]) for b in lists)
+    return DataLoader(dataset, batch_sampler=lists, collate_fn=collate, num_workers=num_workers,
+                      prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
+
+
+def rsu_dropout_mask(n: int, p: float, seed: int, step: int) -> np.ndarray:
+    """(n,) bool: the samples of global step ``step`` that lose their RSU stream; seeded by (seed, step)
+    so a resumed run draws the same masks."""
+    return np.random.default_rng([seed, step, 0x52535544]).random(n) < p
+
+
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -280,22 +303,34 @@ class Objective(nn.Module):
     """The planner plus the imitation losses, so that DDP wraps one module and one forward."""
 
     def __init__(self, planner: nn.Module, cfg: LossConfig, centres: torch.Tensor, scale: torch.Tensor,
-                 top_k: dict[str, int]) -> None:
+                 top_k: dict[str, int], precision: str = "fp32") -> None:
         super().__init__()
         self.planner, self.cfg, self.top_k = planner, cfg, top_k
+        self.autocast_dtype = torch.bfloat16 if precision == "bf16" else None
         self.register_buffer("centres", centres)
         self.register_buffer("scale", scale)
 
-    def forward(self, batch: dict[str, torch.Tensor], lam_router: float) -> tuple[torch.Tensor, dict, Any]:
+    def forward(self, batch: dict[str, torch.Tensor], lam_router: float,
+                rsu_drop: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
+        """``rsu_drop`` (B,) bool: samples whose RSU stream is removed (``rsu_valid`` := 0, which masks
+        every road token exactly), the RSU-dropout augmentation."""
         cfg = self.cfg
-        out = self.planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+        obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
+        if rsu_drop is not None:
+            obs["rsu_valid"] = torch.where(rsu_drop[:, None].to(obs["rsu_valid"].device),
+                                           torch.zeros_like(obs["rsu_valid"]), obs["rsu_valid"])
+        device_type = batch["waypoints"].device.type
+        with torch.autocast(device_type, dtype=self.autocast_dtype or torch.bfloat16,
+                            enabled=self.autocast_dtype is not None):
+            out = self.planner(obs)
         l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights)
         zero = l1.new_zeros(())
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
                                 cfg.label_temperature)
-        router = sum((router_supervision(lg, labels) for lg in out.router_logits.values()), zero)
-        balance = sum((balance_loss(lg, self.top_k[name]) for name, lg in out.router_logits.items()), zero)
-        n_tok = max(1, len(out.router_logits))
+        logits = {name: lg.float() for name, lg in out.router_logits.items()}  # bf16 under autocast
+        router = sum((router_supervision(lg, labels) for lg in logits.values()), zero)
+        balance = sum((balance_loss(lg, self.top_k[name]) for name, lg in logits.items()), zero)
+        n_tok = max(1, len(logits))
         loss = l1 + lam_router * router / n_tok + cfg.lambda_moe * balance / n_tok
         parts = {"train/l1": l1.detach(), "train/router": (router / n_tok).detach(),
                  "train/balance": (balance / n_tok).detach()}
@@ -495,7 +530,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                              f"{ffn.n_experts}: each maneuver cluster supervises one expert")
     top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
-    objective = Objective(planner, cfg.loss, centres, scale, top_k).to(device)
+    objective = Objective(planner, cfg.loss, centres, scale, top_k, cfg.precision).to(device)
     model: nn.Module = objective
     if ddp.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
@@ -547,13 +582,15 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 opt, sched = optimizer_for(stage)
             batches = epoch_batches(len(train_idx), cfg.batch_size, cfg.seed, epoch)
             first = max(0, step - epoch * batches_per_epoch)  # > 0 when resuming inside an epoch
-            for b in batches[first:]:
-                if step >= total_steps:
-                    break
-                local = b[ddp.rank * local_bs:(ddp.rank + 1) * local_bs] if ddp.world > 1 else b
-                batch = to_device(collate([dataset[int(train_idx[i])] for i in local]), device)
+            todo = batches[first:first + total_steps - step]
+            rank_slice = slice(ddp.rank * local_bs, (ddp.rank + 1) * local_bs) if ddp.world > 1 else slice(None)
+            loader = batch_loader(dataset, [train_idx[b[rank_slice]] for b in todo], cfg.num_workers)
+            for b, cpu_batch in zip(todo, loader):
+                batch = to_device(cpu_batch, device)
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
-                loss, parts, pout = model(batch, lam)
+                drop = (torch.from_numpy(rsu_dropout_mask(len(b), cfg.rsu_dropout, cfg.seed, step)[rank_slice])
+                        if cfg.rsu_dropout > 0 else None)
+                loss, parts, pout = model(batch, lam, drop)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip)

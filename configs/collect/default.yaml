@@ -14,6 +14,7 @@ packet_loss: [0.0, 0.2]
 pose_noise: [0.0, 0.6]
 comm_range: 150.0
 policy: expert
+workers: 2  # episodes in parallel (spawned processes); the data does not depend on it
 # Labels are the expert's plan from each state reached; half of every vehicle's 2 s segments it drives a
 # DART-perturbed version of that plan (re-timed x0.6-1.35, shifted up to 0.8 m sideways), so the data
 # shows how the expert recovers from the states a planner's own errors lead to.

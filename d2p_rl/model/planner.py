@@ -106,7 +106,8 @@ class Planner(nn.Module):
         context = torch.cat([target, streams.tokens], dim=1)  # (B, S_c, d)
         mask = torch.cat([streams.mask.new_ones(B, 1), streams.mask], dim=1)  # (B, S_c)
         types = torch.cat([streams.types.new_full((1,), TARGET), streams.types])  # (S_c,)
-        head = self.head(context, mask, types)
+        with torch.autocast(context.device.type, enabled=False):  # waypoints in fp32 under mixed precision
+            head = self.head(context.float(), mask, types)
         return PlannerOutput(
             waypoints=head.waypoints * self.waypoint_scale,
             router_logits=streams.router_logits,

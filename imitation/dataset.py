@@ -194,6 +194,43 @@ class ExpertDataset(Dataset):
         scen = torch.tensor([m["scenario_index"] for m in self.episode_meta], dtype=torch.int64)
         self.scenario = scen[self._pos] if len(scen) else torch.zeros(0, dtype=torch.int64)
         self._tds: dict[int, dict[str, torch.Tensor]] = {}
+        self._mem: dict[str, torch.Tensor] | None = None  # every frame in RAM (load_into_memory)
+        self._ep_start = torch.zeros(0, dtype=torch.int64)
+
+    def load_into_memory(self) -> ExpertDataset:
+        """Copy every episode's frames into one in-RAM tensor per key (about 61 kB per frame), so that
+        :meth:`batch` gathers a whole batch with one index per key instead of ~15 tensor ops per sample."""
+        if self._mem is None and self.episode_paths:
+            frames = [self._episode(k) for k in range(len(self.episode_paths))]
+            lengths = torch.tensor([len(f["step"]) for f in frames], dtype=torch.int64)
+            self._ep_start = torch.cumsum(lengths, 0) - lengths
+            self._mem = {key: torch.cat([f[key] for f in frames]) for key in frames[0]}
+            self._tds = {}
+        return self
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
+        """``collate([self[i] for i in indices])``, vectorised when the frames are in memory."""
+        idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
+        if self._mem is None:
+            return collate([self[int(i)] for i in idx])
+        if len(idx) and not (-len(self) <= int(idx.min()) and int(idx.max()) < len(self)):
+            raise IndexError(f"indices out of range for a dataset of {len(self)} samples")
+        idx = idx % max(len(self), 1)
+        start = self._ep_start[self._pos[idx]]  # (B,) first row of each sample's episode
+        steps = self._step[idx, None] - (S.T_HIST - 1) + torch.arange(S.T_HIST)  # (B, T)
+        hist = start[:, None] + self._offset[idx, None] + steps.clamp(min=0)  # (B, T) rows, oldest first
+        rows = start + self._row[idx]  # (B,)
+        mem = self._mem
+        rsu = mem["rsu_bev"][hist]  # (B, T, Cr, H, W)
+        rsu[steps < 0] = 0
+        out = {"bev": mem["bev"][hist], "rsu_bev": rsu}
+        for key in FLOAT_KEYS:
+            out[key] = mem[key][rows].to(torch.float32)
+        for key in ("waypoints", "waypoints_valid", "curvature"):
+            out[key] = mem[key][rows]
+        out["scenario"], out["episode"], out["vehicle"] = self.scenario[idx], self.episode[idx], self.vehicle[idx]
+        out["route_id"], out["step"] = self.route_ids[idx], self._step[idx]
+        return out
 
     def __len__(self) -> int:
         return len(self._row)
@@ -320,6 +357,28 @@ class ConcatExpertDataset(Dataset):
 
     def __len__(self) -> int:
         return int(self._starts[-1])
+
+    def load_into_memory(self) -> ConcatExpertDataset:
+        for d in self.datasets:
+            d.load_into_memory()
+        return self
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
+        """``collate([self[i] for i in indices])``: each part gathers its samples, then the original order."""
+        idx = np.asarray(indices, dtype=np.int64)
+        if len(idx) and not (-len(self) <= idx.min() and idx.max() < len(self)):
+            raise IndexError(f"indices out of range for a dataset of {len(self)} samples")
+        idx = idx % max(len(self), 1)
+        which = np.searchsorted(self._starts, idx, side="right") - 1
+        order, parts = [], []
+        for k in np.unique(which):
+            sel = np.nonzero(which == k)[0]
+            part = self.datasets[int(k)].batch(idx[sel] - self._starts[k])
+            part["route_id"] = part["route_id"] + int(k) * ROUTE_BLOCK
+            order.append(sel)
+            parts.append(part)
+        inverse = torch.from_numpy(np.argsort(np.concatenate(order), kind="stable"))
+        return {key: torch.cat([p[key] for p in parts])[inverse] for key in parts[0]}
 
     def _locate(self, i: int) -> tuple[int, int]:
         if not -len(self) <= i < len(self):

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
@@ -136,6 +136,7 @@ class ImitateConfig:
     min_future: int = 1  # samples need at least this many valid future waypoints
     seed: int = 0
     num_workers: int = 0  # DataLoader worker processes that load the next batches while the model trains
+    in_memory: bool = False  # copy the datasets into RAM (~61 kB per sample) and gather each batch vectorised
     precision: str = "fp32"  # "fp32" or "bf16": autocast of the training forward (the planning head stays fp32)
     rsu_dropout: float = 0.0  # probability that a training sample loses its whole RSU stream (rsu_valid := 0)
     device: str = "auto"  # "auto", "cpu" or "cuda"
@@ -226,12 +227,13 @@ def make_optimizer(params: list[nn.Parameter], cfg: OptimConfig, lr: float, tota
     return opt, sched
 
 
-def batch_loader(dataset: Dataset, index_batches: list[np.ndarray], num_workers: int) -> Iterable[dict]:
+def batch_loader(dataset: ExpertDataset | ConcatExpertDataset, index_batches: list[np.ndarray],
+                 num_workers: int) -> Iterable[dict]:
     """The collated batches of ``index_batches``, in order. With ``num_workers`` > 0 a DataLoader loads
     the next ones in worker processes while the model trains (the order, hence the run, is unchanged)."""
     lists = [[int(i) for i in b] for b in index_batches]
     if num_workers == 0 or not lists:
-        return (collate([dataset[i] for i in b]) for b in lists)
+        return (dataset.batch(b) for b in lists)
     return DataLoader(dataset, batch_sampler=lists, collate_fn=collate, num_workers=num_workers,
                       prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
 
@@ -351,7 +353,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
     if max_batches:
         batches = batches[:max_batches]
     for b in batches:
-        batch = to_device(collate([dataset[i] for i in b]), device)
+        batch = to_device(dataset.batch(b), device)
         out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
         ade, fde = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
         full = batch["waypoints_valid"].all(-1)
@@ -505,6 +507,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
+    if cfg.in_memory:
+        dataset.load_into_memory()
 
     # model, clusters, optimiser ----------------------------------------------------------------------
     mcfg = planner_config(cfg)

@@ -3,20 +3,21 @@
 # Sized for <= 30 minutes on the 2-core CPU, dataset included (stage times in the README).
 model: [default]
 data: default
-epochs: 5
-batch_size: 128
+epochs: 4
+batch_size: 64
 precision: bf16  # autocast of the training forward (AMX/AVX-512 bf16 on this CPU); the planning head stays fp32
+in_memory: true  # the datasets in RAM (~61 kB per sample, ~4.5 GB after two DAgger rounds): vectorised batches
 rsu_dropout: 0.2  # a fifth of the training samples lose the RSU stream: the ego stream must drive on its own
 val_fraction: 0.1
-val_batches: 20
-log_every: 10
-checkpoint_every: 100
+val_batches: 40
+log_every: 20
+checkpoint_every: 200
 optim:
-  lr: 1.4e-3  # 1e-3 at batch 64, sqrt-scaled to batch 128
-  warmup_steps: 50
+  lr: 1.0e-3
+  warmup_steps: 100
 loss:
   lambda_router: 0.03
-  router_anneal_steps: 500
+  router_anneal_steps: 1000
   lambda_moe: 0.01
 eval_config: default
 eval_benchmark: default

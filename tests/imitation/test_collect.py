@@ -1,5 +1,6 @@
 """``d2p-rl collect``: the written dataset equals what the env produced; resume equals one uninterrupted run."""
 
+import dataclasses
 import json
 import shutil
 
@@ -179,6 +180,19 @@ def test_resume_after_interruption_equals_one_run(tmp_path, monkeypatch):
     assert collect(cfg, out=tmp_path / "extended", resume=True)["new_episodes"] == 0
 
 
+def test_parallel_workers_write_the_same_dataset(tmp_path):
+    """Episode i is a function of (seed, i): two spawned workers write what one process writes, and a
+    dataset collected with one worker can be resumed with two."""
+    cfg = small_config(episodes=3)
+    collect(cfg, out=tmp_path / "one")
+    summary = collect(dataclasses.replace(cfg, workers=2), out=tmp_path / "two")
+    assert summary["new_episodes"] == 3
+    assert_same_dataset(tmp_path / "one", tmp_path / "two")
+    collect(small_config(episodes=4), out=tmp_path / "one", resume=True)
+    collect(dataclasses.replace(small_config(episodes=4), workers=2), out=tmp_path / "two", resume=True)
+    assert_same_dataset(tmp_path / "one", tmp_path / "two")
+
+
 def test_partial_episode_is_ignored_and_redone(tmp_path):
     cfg = small_config(episodes=2)
     collect(cfg, out=tmp_path / "ref")
@@ -231,6 +245,7 @@ def test_resume_on_an_empty_directory_starts_fresh(tmp_path):
     ({"env": {"n_vehicles": 9}}, "env.n_vehicles"),
     ({"latency_ms": ["fast"]}, "latency_ms"),
     ({"bogus": 1}, "bogus"),
+    ({"workers": 0}, "workers"),
 ])
 def test_bad_config_values_name_the_field(override, field):
     with pytest.raises(ConfigError) as err:

@@ -17,6 +17,7 @@ from d2p_rl.imitation.dataset import (
     CURVATURE_FEATURES,
     EPISODE_DATA,
     MAX_VEHICLES,
+    ConcatExpertDataset,
     ExpertDataset,
     collate,
     episode_dir,
@@ -118,6 +119,30 @@ def test_dataloader_batches_dicts_of_tensors(dataset_root):
     assert batch["bev"].dtype == torch.uint8
     assert batch["waypoints"].shape == (4, S.T_FUTURE, 2) and batch["route_id"].shape == (4,)
     assert set(batch) >= set(S.VEHICLE_OBS_KEYS) | {"waypoints", "curvature", "scenario", "episode", "vehicle"}
+
+
+@pytest.mark.parametrize("in_memory", [False, True])
+def test_batch_equals_collated_items(dataset_root, in_memory):
+    """``batch`` (vectorised over the in-RAM frames) returns exactly what collating items returns, histories
+    before step 0 included (ego rows clamped, RSU rows zeroed); ``ConcatExpertDataset.batch`` keeps the order."""
+    ds = ExpertDataset(dataset_root, exclude_status=(), min_future=0)
+    if in_memory:
+        ds.load_into_memory()
+    idx = np.random.default_rng(0).permutation(len(ds))[:40]
+    idx = np.concatenate([idx, np.nonzero(ds._step.numpy() < S.T_HIST - 1)[0][:5], [-1]])
+    ref = collate([ds[int(i)] for i in idx])
+    got = ds.batch(idx)
+    assert set(ref) == set(got)
+    for k in ref:
+        assert got[k].dtype == ref[k].dtype and torch.equal(got[k], ref[k]), k
+    other = ExpertDataset(dataset_root, exclude_status=(), min_future=5)
+    cat = ConcatExpertDataset([ds, other.load_into_memory() if not in_memory else other])
+    cidx = np.random.default_rng(1).permutation(len(cat))[:60]
+    ref, got = collate([cat[int(i)] for i in cidx]), cat.batch(cidx)
+    for k in ref:
+        assert torch.equal(got[k], ref[k]), k
+    with pytest.raises(IndexError):
+        ds.batch([len(ds)])
 
 
 def test_episode_subset_and_history_rows(dataset_root):

@@ -15,7 +15,7 @@ from d2p_rl.config import load_config, merge_config
 from d2p_rl.imitation.collect import CollectConfig, collect
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import fit_maneuver_clusters
-from d2p_rl.imitation.train import ImitateConfig, Objective, imitate
+from d2p_rl.imitation.train import ImitateConfig, Objective, batch_loader, imitate, rsu_dropout_mask
 from d2p_rl.model import build_planner, load_planner_config
 
 
@@ -70,16 +70,69 @@ def test_loss_decreases_when_overfitting_a_fixed_batch(data):
     assert losses[-1] < 0.5 * losses[0]
 
 
-def test_resume_equals_uninterrupted(data, tmp_path):
-    imitate(_cfg(max_steps=3), out=tmp_path / "a", data=data)
-    imitate(_cfg(max_steps=6), out=tmp_path / "a", data=data, resume=tmp_path / "a")
-    imitate(_cfg(max_steps=6), out=tmp_path / "b", data=data)
+@pytest.mark.parametrize("extra", [{}, {"rsu_dropout": 0.5, "precision": "bf16", "num_workers": 1}],
+                         ids=["plain", "dropout-bf16-loader"])
+def test_resume_equals_uninterrupted(data, tmp_path, extra):
+    imitate(_cfg(max_steps=3, **extra), out=tmp_path / "a", data=data)
+    imitate(_cfg(max_steps=6, **extra), out=tmp_path / "a", data=data, resume=tmp_path / "a")
+    imitate(_cfg(max_steps=6, **extra), out=tmp_path / "b", data=data)
     a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
     assert a["step"] == b["step"] == 6
     for k in b["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
     rows_a = (tmp_path / "a" / "metrics.csv").read_text().splitlines()
     assert len([r for r in rows_a[1:] if r.split(",")[0] == "6"]) >= 1
+    if extra:  # the options change the run (they are not ignored by the loop)
+        imitate(_cfg(max_steps=6), out=tmp_path / "c", data=data)
+        c = load_checkpoint(tmp_path / "c" / "last.pt")
+        assert any(not torch.allclose(b["model"][k], c["model"][k]) for k in b["model"])
+
+
+def test_rsu_dropout_removes_the_road_stream_of_the_dropped_samples_only(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
+    planner = build_planner(load_planner_config("tiny")).eval()
+    obj = Objective(planner, ImitateConfig().loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    drop = torch.tensor([True, False, True, False, False, True])
+    with torch.no_grad():
+        _, _, out = obj(batch, 0.0, drop)
+        full = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+        dropped = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
+        dropped["rsu_valid"] = torch.zeros_like(batch["rsu_valid"])
+        none = planner(dropped)
+    torch.testing.assert_close(out.waypoints[drop], none.waypoints[drop], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out.waypoints[~drop], full.waypoints[~drop], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
+
+
+def test_rsu_dropout_mask_is_seeded_per_step():
+    m = rsu_dropout_mask(20000, 0.2, seed=0, step=5)
+    assert m.dtype == bool and abs(m.mean() - 0.2) < 0.01
+    assert np.array_equal(m, rsu_dropout_mask(20000, 0.2, seed=0, step=5))
+    assert not np.array_equal(m, rsu_dropout_mask(20000, 0.2, seed=0, step=6))
+    assert not rsu_dropout_mask(100, 0.0, seed=0, step=0).any()
+
+
+def test_bf16_autocast_keeps_waypoints_in_fp32(data):
+    ds = ExpertDataset(data, min_future=10)
+    obs = {k: v for k, v in collate([ds[i] for i in range(4)]).items() if k in S.VEHICLE_OBS_KEYS}
+    planner = build_planner(load_planner_config("tiny")).eval()
+    with torch.no_grad():
+        ref = planner(obs).waypoints
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = planner(obs).waypoints
+    assert out.dtype == torch.float32
+    assert (out - ref).abs().max() < 0.05 * (1.0 + ref.abs().max())
+
+
+def test_batch_loader_workers_yield_the_same_batches(data):
+    ds = ExpertDataset(data)
+    batches = [np.arange(i, i + 4) for i in range(0, 12, 4)]
+    for x, y in zip(batch_loader(ds, batches, 0), batch_loader(ds, batches, 1), strict=True):
+        assert set(x) == set(y)
+        for k in x:
+            assert torch.equal(x[k], y[k]), k
 
 
 def test_checkpoint_of_another_model_config_names_mismatched_keys(data, tmp_path):
@@ -136,4 +189,10 @@ def test_bad_config_values_are_named():
         merge_config(ImitateConfig, {"loss": {"router_label": "fuzzy"}})
     with pytest.raises(ValueError, match="batch_size"):
         merge_config(ImitateConfig, {"batch_size": 0})
+    with pytest.raises(ValueError, match="precision.*fp32.*bf16"):
+        merge_config(ImitateConfig, {"precision": "fp16"})
+    with pytest.raises(ValueError, match="rsu_dropout"):
+        merge_config(ImitateConfig, {"rsu_dropout": 1.5})
+    with pytest.raises(ValueError, match="num_workers"):
+        merge_config(ImitateConfig, {"num_workers": -1})
     assert S.T_FUTURE == 10

@@ -1,5 +1,6 @@
 # The occlusion scenarios (a challenger hidden by a corner building): where the RSU's view must matter.
-# 8 held-out seeds (>= 10000) x 3 scenarios = 24 episodes; used to compare D2P with the `single` baseline.
+# 16 held-out seeds (>= 10000) x 3 scenarios = 48 episodes (144 routes with 3 vehicles); used to compare D2P
+# with the `single` baseline. (Session 2 used the first 8 seeds: 72 routes, about 4 DS of standard error.)
 routes:
 - {scenario: occluded_crossing, seed: 10000}
 - {scenario: occluded_crossing, seed: 10001}
@@ -9,6 +10,14 @@ routes:
 - {scenario: occluded_crossing, seed: 10005}
 - {scenario: occluded_crossing, seed: 10006}
 - {scenario: occluded_crossing, seed: 10007}
+- {scenario: occluded_crossing, seed: 10008}
+- {scenario: occluded_crossing, seed: 10009}
+- {scenario: occluded_crossing, seed: 10010}
+- {scenario: occluded_crossing, seed: 10011}
+- {scenario: occluded_crossing, seed: 10012}
+- {scenario: occluded_crossing, seed: 10013}
+- {scenario: occluded_crossing, seed: 10014}
+- {scenario: occluded_crossing, seed: 10015}
 - {scenario: vru_emerging, seed: 10000}
 - {scenario: vru_emerging, seed: 10001}
 - {scenario: vru_emerging, seed: 10002}
@@ -17,6 +26,14 @@ routes:
 - {scenario: vru_emerging, seed: 10005}
 - {scenario: vru_emerging, seed: 10006}
 - {scenario: vru_emerging, seed: 10007}
+- {scenario: vru_emerging, seed: 10008}
+- {scenario: vru_emerging, seed: 10009}
+- {scenario: vru_emerging, seed: 10010}
+- {scenario: vru_emerging, seed: 10011}
+- {scenario: vru_emerging, seed: 10012}
+- {scenario: vru_emerging, seed: 10013}
+- {scenario: vru_emerging, seed: 10014}
+- {scenario: vru_emerging, seed: 10015}
 - {scenario: right_turn_vru, seed: 10000}
 - {scenario: right_turn_vru, seed: 10001}
 - {scenario: right_turn_vru, seed: 10002}
@@ -25,3 +42,11 @@ routes:
 - {scenario: right_turn_vru, seed: 10005}
 - {scenario: right_turn_vru, seed: 10006}
 - {scenario: right_turn_vru, seed: 10007}
+- {scenario: right_turn_vru, seed: 10008}
+- {scenario: right_turn_vru, seed: 10009}
+- {scenario: right_turn_vru, seed: 10010}
+- {scenario: right_turn_vru, seed: 10011}
+- {scenario: right_turn_vru, seed: 10012}
+- {scenario: right_turn_vru, seed: 10013}
+- {scenario: right_turn_vru, seed: 10014}
+- {scenario: right_turn_vru, seed: 10015}

@@ -440,6 +440,7 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     if rounds == 0:
         return _fit(cfg, out, roots, resume is not None)
     if main:
+        out.mkdir(parents=True, exist_ok=True)  # --data given: nothing has created RUN yet
         (out / "config.yaml").write_text(to_yaml(cfg))
     init: Path | None = None
     summary: dict = {}

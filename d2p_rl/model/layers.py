@@ -73,7 +73,7 @@ def sincos_2d(d: int, height: int, width: int) -> torch.Tensor:
 
 
 class RMSNorm(nn.Module):
-    """Root-mean-square layer norm (LLaMA): x / rms(x) * weight."""
+    """Root-mean-square layer norm (LLaMA): x / rms(x) * weight, computed in fp32 (also under bf16 autocast)."""
 
     def __init__(self, dim: int, eps: float = 1e-5) -> None:
         super().__init__()
@@ -81,7 +81,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
+        return F.rms_norm(x.float(), (x.shape[-1],), self.weight, self.eps).type_as(x)
 
 
 class SwiGLU(nn.Module):

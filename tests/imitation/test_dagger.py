@@ -129,3 +129,8 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     again = imitate(cfg, resume=tmp_path)
     assert (tmp_path / "round_0" / "best.pt").stat().st_mtime_ns == mtime
     assert (tmp_path / "best.pt").is_file() and again["train_samples"] == summary["train_samples"]
+    # --data given and RUN does not exist yet: the run creates it
+    fresh = tmp_path / "new" / "run"
+    imitate(merge_config(ImitateConfig, {**base, "dagger": {"rounds": 1, "episodes": 1, "epochs": 1}}),
+            out=fresh, data=tmp_path / "data")
+    assert (fresh / "config.yaml").is_file() and (fresh / "round_0" / "best.pt").is_file()

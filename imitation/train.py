@@ -137,7 +137,8 @@ class ImitateConfig:
     seed: int = 0
     num_workers: int = 0  # DataLoader worker processes that load the next batches while the model trains
     in_memory: bool = False  # copy the datasets into RAM (~61 kB per sample) and gather each batch vectorised
-    precision: str = "fp32"  # "fp32" or "bf16": autocast of the training forward (the planning head stays fp32)
+    precision: str = "fp32"  # "fp32", "bf16" (autocast of the training forward; the planning head stays fp32) or
+    # "auto": bf16 where the hardware has it natively (CUDA bf16, CPU AVX512-BF16 / AMX), else fp32
     rsu_dropout: float = 0.0  # probability that a training sample loses its whole RSU stream (rsu_valid := 0)
     device: str = "auto"  # "auto", "cpu" or "cuda"
     threads: int = 0  # torch intra-op threads (0 = torch's default)
@@ -158,7 +159,7 @@ class ImitateConfig:
         check_range("val_fraction", self.val_fraction, 0.0, 0.9)
         check_choice("device", self.device, ["auto", "cpu", "cuda"])
         check_range("num_workers", self.num_workers, 0)
-        check_choice("precision", self.precision, ["fp32", "bf16"])
+        check_choice("precision", self.precision, ["fp32", "bf16", "auto"])
         check_range("rsu_dropout", self.rsu_dropout, 0.0, 1.0)
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
@@ -170,6 +171,16 @@ class ImitateConfig:
 
 def planner_config(cfg: ImitateConfig) -> PlannerConfig:
     return load_planner_config(*cfg.model, overrides=cfg.model_overrides)
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` -> ``bf16`` where bf16 matmuls/convs are native (emulated bf16 is slower than fp32), else fp32."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return "bf16" if native else "fp32"
 
 
 def _device(name: str) -> torch.device:
@@ -535,7 +546,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                              f"{ffn.n_experts}: each maneuver cluster supervises one expert")
     top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
-    objective = Objective(planner, cfg.loss, centres, scale, top_k, cfg.precision).to(device)
+    objective = Objective(planner, cfg.loss, centres, scale, top_k, resolve_precision(cfg.precision, device)).to(device)
     model: nn.Module = objective
     if ddp.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
@@ -631,6 +642,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
 
     summary = {"out": str(out), "steps": step, "epochs": epoch, "train_samples": len(train_idx),
                "val_samples": len(val_idx), "best_val_ade": best_ade,
+               "precision": resolve_precision(cfg.precision, device),
                "wall_s": time.perf_counter() - t_start,
                "train_samples_per_s": samples_seen / max(time.perf_counter() - t_start, 1e-9)}
     if ddp.main:

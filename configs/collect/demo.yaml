@@ -9,3 +9,4 @@ latency_ms: [0, 200, 400]
 packet_loss: [0.0, 0.2]
 pose_noise: [0.0, 0.4]
 policy: expert
+workers: 2

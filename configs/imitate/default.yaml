@@ -5,7 +5,7 @@ model: [default]
 data: default
 epochs: 4
 batch_size: 64
-precision: bf16  # autocast of the training forward (AMX/AVX-512 bf16 on this CPU); the planning head stays fp32
+precision: auto  # bf16 autocast where native (AMX / AVX512-BF16 here, CUDA), else fp32; the head stays fp32
 in_memory: true  # the datasets in RAM (~61 kB per sample, ~4.5 GB after two DAgger rounds): vectorised batches
 rsu_dropout: 0.2  # a fifth of the training samples lose the RSU stream: the ego stream must drive on its own
 val_fraction: 0.1

@@ -3,6 +3,8 @@ model: [default]
 data: demo
 epochs: 2
 batch_size: 64
+precision: auto
+in_memory: true
 val_fraction: 0.15
 log_every: 10
 optim:

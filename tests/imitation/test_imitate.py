@@ -15,7 +15,14 @@ from d2p_rl.config import load_config, merge_config
 from d2p_rl.imitation.collect import CollectConfig, collect
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import fit_maneuver_clusters
-from d2p_rl.imitation.train import ImitateConfig, Objective, batch_loader, imitate, rsu_dropout_mask
+from d2p_rl.imitation.train import (
+    ImitateConfig,
+    Objective,
+    batch_loader,
+    imitate,
+    resolve_precision,
+    rsu_dropout_mask,
+)
 from d2p_rl.model import build_planner, load_planner_config
 
 
@@ -189,6 +196,8 @@ def test_bad_config_values_are_named():
         merge_config(ImitateConfig, {"loss": {"router_label": "fuzzy"}})
     with pytest.raises(ValueError, match="batch_size"):
         merge_config(ImitateConfig, {"batch_size": 0})
+    assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
+    assert resolve_precision("auto", torch.device("cpu")) in ("fp32", "bf16")
     with pytest.raises(ValueError, match="precision.*fp32.*bf16"):
         merge_config(ImitateConfig, {"precision": "fp16"})
     with pytest.raises(ValueError, match="rsu_dropout"):

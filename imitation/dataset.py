@@ -90,6 +90,7 @@ MAX_VEHICLES = 4  # route_id = episode * MAX_VEHICLES + vehicle (EnvConfig allow
 CURVATURE_FEATURES = ("kappa_near", "kappa_far", "yaw_change", "length")
 MIN_ARC = 1.0  # [m] floor of the arc length in kappa: a standing vehicle has curvature ~0, not noise / 0
 FLOAT_KEYS = ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed")
+LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature")
 
 
 def episode_dir(root: Path, index: int) -> Path:
@@ -126,13 +127,22 @@ def discover_episodes(root: Path | str) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
-def rebuild_rows(offset: int, step: int, T: int = S.T_HIST) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a vehicle's history at ``step`` (oldest first) and which of them lie before step 0.
+def rebuild_rows(offset: int | np.ndarray, step: int | np.ndarray, T: int = S.T_HIST) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of a vehicle's history at ``step`` (oldest first) and which of them lie before step 0: (T,) for
+    scalars, (B, T) for arrays of B samples.
 
     Clamping to the first row reproduces the env's ego history; the mask zeroes the RSU history.
     """
-    steps = step - (T - 1) + np.arange(T)
-    return offset + np.maximum(steps, 0), steps < 0
+    steps = np.asarray(step)[..., None] - (T - 1) + np.arange(T)  # (..., T)
+    return np.asarray(offset)[..., None] + np.maximum(steps, 0), steps < 0
+
+
+def _wrap_indices(indices: Sequence[int] | np.ndarray, n: int) -> np.ndarray:
+    """``indices`` as int64 in [0, n) (negative ones count from the end); IndexError when out of range."""
+    idx = np.asarray(indices, dtype=np.int64)
+    if len(idx) and not (-n <= idx.min() and idx.max() < n):
+        raise IndexError(f"indices out of range for a dataset of {n} samples")
+    return idx % max(n, 1)
 
 
 def _cat(parts: list[np.ndarray]) -> torch.Tensor:
@@ -210,23 +220,20 @@ class ExpertDataset(Dataset):
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
         """``collate([self[i] for i in indices])``, vectorised when the frames are in memory."""
-        idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
+        idx = torch.from_numpy(_wrap_indices(indices, len(self)))
         if self._mem is None:
             return collate([self[int(i)] for i in idx])
-        if len(idx) and not (-len(self) <= int(idx.min()) and int(idx.max()) < len(self)):
-            raise IndexError(f"indices out of range for a dataset of {len(self)} samples")
-        idx = idx % max(len(self), 1)
         start = self._ep_start[self._pos[idx]]  # (B,) first row of each sample's episode
-        steps = self._step[idx, None] - (S.T_HIST - 1) + torch.arange(S.T_HIST)  # (B, T)
-        hist = start[:, None] + self._offset[idx, None] + steps.clamp(min=0)  # (B, T) rows, oldest first
+        hist, before = rebuild_rows(self._offset[idx].numpy(), self._step[idx].numpy())  # (B, T) in-episode rows
+        hist = start[:, None] + torch.from_numpy(hist)  # (B, T) rows of the in-RAM frames, oldest first
         rows = start + self._row[idx]  # (B,)
         mem = self._mem
         rsu = mem["rsu_bev"][hist]  # (B, T, Cr, H, W)
-        rsu[steps < 0] = 0
+        rsu[torch.from_numpy(before)] = 0
         out = {"bev": mem["bev"][hist], "rsu_bev": rsu}
         for key in FLOAT_KEYS:
             out[key] = mem[key][rows].to(torch.float32)
-        for key in ("waypoints", "waypoints_valid", "curvature"):
+        for key in LABEL_KEYS:
             out[key] = mem[key][rows]
         out["scenario"], out["episode"], out["vehicle"] = self.scenario[idx], self.episode[idx], self.vehicle[idx]
         out["route_id"], out["step"] = self.route_ids[idx], self._step[idx]
@@ -264,9 +271,8 @@ class ExpertDataset(Dataset):
         item = {"bev": frames["bev"][hist_t], "rsu_bev": rsu}
         for key in FLOAT_KEYS:
             item[key] = frames[key][row].clone().to(torch.float32)  # a copy: the maps are writable
-        item["waypoints"] = frames["waypoints"][row].clone()
-        item["waypoints_valid"] = frames["waypoints_valid"][row].clone()
-        item["curvature"] = frames["curvature"][row].clone()
+        for key in LABEL_KEYS:
+            item[key] = frames[key][row].clone()
         item["scenario"] = self.scenario[i].clone()
         item["episode"] = self.episode[i].clone()
         item["vehicle"] = self.vehicle[i].clone()
@@ -365,10 +371,7 @@ class ConcatExpertDataset(Dataset):
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
         """``collate([self[i] for i in indices])``: each part gathers its samples, then the original order."""
-        idx = np.asarray(indices, dtype=np.int64)
-        if len(idx) and not (-len(self) <= idx.min() and idx.max() < len(self)):
-            raise IndexError(f"indices out of range for a dataset of {len(self)} samples")
-        idx = idx % max(len(self), 1)
+        idx = _wrap_indices(indices, len(self))
         which = np.searchsorted(self._starts, idx, side="right") - 1
         order, parts = [], []
         for k in np.unique(which):

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
 from d2p_rl.config import check_choice, check_range, load_config, to_dict, to_yaml
-from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, collate, split_by_route
+from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.losses import (
     ade_fde,
     balance_loss,
@@ -242,10 +242,10 @@ def batch_loader(dataset: ExpertDataset | ConcatExpertDataset, index_batches: li
                  num_workers: int) -> Iterable[dict]:
     """The collated batches of ``index_batches``, in order. With ``num_workers`` > 0 a DataLoader loads
     the next ones in worker processes while the model trains (the order, hence the run, is unchanged)."""
-    lists = [[int(i) for i in b] for b in index_batches]
-    if num_workers == 0 or not lists:
-        return (dataset.batch(b) for b in lists)
-    return DataLoader(dataset, batch_sampler=lists, collate_fn=collate, num_workers=num_workers,
+    if num_workers == 0 or not index_batches:
+        return (dataset.batch(b) for b in index_batches)
+    # each "sample" of this loader is one batch of indices, gathered by the same dataset.batch in a worker
+    return DataLoader(index_batches, batch_size=None, collate_fn=dataset.batch, num_workers=num_workers,
                       prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
 
 
@@ -319,7 +319,7 @@ class Objective(nn.Module):
                  top_k: dict[str, int], precision: str = "fp32") -> None:
         super().__init__()
         self.planner, self.cfg, self.top_k = planner, cfg, top_k
-        self.autocast_dtype = torch.bfloat16 if precision == "bf16" else None
+        self.bf16 = precision == "bf16"
         self.register_buffer("centres", centres)
         self.register_buffer("scale", scale)
 
@@ -330,11 +330,8 @@ class Objective(nn.Module):
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         if rsu_drop is not None:
-            obs["rsu_valid"] = torch.where(rsu_drop[:, None].to(obs["rsu_valid"].device),
-                                           torch.zeros_like(obs["rsu_valid"]), obs["rsu_valid"])
-        device_type = batch["waypoints"].device.type
-        with torch.autocast(device_type, dtype=self.autocast_dtype or torch.bfloat16,
-                            enabled=self.autocast_dtype is not None):
+            obs["rsu_valid"] = obs["rsu_valid"].masked_fill(rsu_drop[:, None].to(obs["rsu_valid"].device), 0)
+        with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
         l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights)
         zero = l1.new_zeros(())
@@ -546,7 +543,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                              f"{ffn.n_experts}: each maneuver cluster supervises one expert")
     top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
-    objective = Objective(planner, cfg.loss, centres, scale, top_k, resolve_precision(cfg.precision, device)).to(device)
+    precision = resolve_precision(cfg.precision, device)
+    objective = Objective(planner, cfg.loss, centres, scale, top_k, precision).to(device)
     model: nn.Module = objective
     if ddp.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
@@ -642,7 +640,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
 
     summary = {"out": str(out), "steps": step, "epochs": epoch, "train_samples": len(train_idx),
                "val_samples": len(val_idx), "best_val_ade": best_ade,
-               "precision": resolve_precision(cfg.precision, device),
+               "precision": precision,
                "wall_s": time.perf_counter() - t_start,
                "train_samples_per_s": samples_seen / max(time.perf_counter() - t_start, 1e-9)}
     if ddp.main:

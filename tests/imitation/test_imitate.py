@@ -11,7 +11,7 @@ import torch.multiprocessing as tmp
 
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
-from d2p_rl.config import load_config, merge_config
+from d2p_rl.config import load_config, merge_config, to_dict
 from d2p_rl.imitation.collect import CollectConfig, collect
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import fit_maneuver_clusters
@@ -205,3 +205,10 @@ def test_bad_config_values_are_named():
     with pytest.raises(ValueError, match="num_workers"):
         merge_config(ImitateConfig, {"num_workers": -1})
     assert S.T_FUTURE == 10
+
+
+def test_single_baseline_is_trained_exactly_like_the_default():
+    """configs/imitate/single.yaml repeats default.yaml (the loader has no inheritance): only the model differs."""
+    default, single = (to_dict(load_config(ImitateConfig, "imitate", name)) for name in ("default", "single"))
+    assert single.pop("model") == ["default", "single"] and default.pop("model") == ["default"]
+    assert single == default

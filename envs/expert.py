@@ -26,7 +26,7 @@ from highway_env.vehicle.controller import ControlledVehicle
 
 from d2p_rl import spaces as S
 from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, box_distance
-from d2p_rl.geometry import world_to_frame
+from d2p_rl.geometry import frame_to_world, world_to_frame
 
 
 @dataclass
@@ -203,3 +203,43 @@ class ExpertPolicy:
             if t_me_in < t_out + cfg.time_gap and t_in < t_me_out + cfg.time_gap:
                 stops.append((s_in - cfg.stop_margin, 0.0, ego.LENGTH / 2))
         return stops
+
+
+_OBJECT_LAYERS = [S.EGO_CHANNELS.index("vehicles"), S.EGO_CHANNELS.index("vrus")]
+_EGO_CELLS = S.EGO_GRID.cell_centres()  # (H, W, 2) frame coordinates of the ego raster's pixel centres
+
+
+def seen_objects(env, agent: str) -> list:
+    """The road users drawn in ``agent``'s current ego raster (line of sight and view window applied).
+
+    An object counts as seen when a set pixel of the raster's ``vehicles`` or ``vrus`` layer lies on its
+    footprint (within one pixel): a car half hidden by a building corner is seen by its visible half. Two
+    touching objects may lend each other pixels; in the scenes of this env that is rare.
+    """
+    me = env.vehicles[agent]
+    frame = me.history[-1]  # (C, H, W) current frame
+    occupied = (frame[_OBJECT_LAYERS] > 0).any(axis=0)  # (H, W)
+    if not occupied.any():
+        return []
+    points = frame_to_world(_EGO_CELLS[occupied], env._pose(me.ego))  # (n, 2) world centres of set pixels
+    return [o for o in env.world.road.vehicles
+            if o is not me.ego and box_distance(points, o).min() <= S.EGO_GRID.res]
+
+
+class EgoViewExpert(ExpertPolicy):
+    """The expert restricted to what each vehicle's own raster shows now: the same planner, but a road
+    user it cannot see (behind a building, outside the 48 x 48 m window) does not exist for it.
+
+    It measures what seeing beyond the own raster is worth on a benchmark: DS(``expert``) -
+    DS(``expert_ego``) is what the hidden road users cost a driver as good as the expert. It is an
+    estimate, not a bound: a more cautious ego-only driver can do better, and the RSU does not show
+    everything the privileged expert knows (intents, exact speeds). It remembers nothing between steps
+    and never labels data; it is a diagnostic of benchmarks (is the RSU needed here?), not a teacher.
+    """
+
+    def plan(self, env, agent: str) -> np.ndarray:
+        self._agent_of = {id(w.ego): name for name, w in env.vehicles.items()}
+        return super().plan(env, agent)
+
+    def _others(self, env, ego):
+        return seen_objects(env, self._agent_of[id(ego)])

@@ -58,4 +58,15 @@ def _expert() -> Policy:
     return ExpertPolicy()
 
 
-POLICIES: dict[str, Callable[[], Policy]] = {"idle": IdlePolicy, "route": RoutePolicy, "expert": _expert}
+def _expert_ego() -> Policy:
+    from d2p_rl.envs.expert import EgoViewExpert
+
+    return EgoViewExpert()
+
+
+POLICIES: dict[str, Callable[[], Policy]] = {
+    "idle": IdlePolicy,
+    "route": RoutePolicy,
+    "expert": _expert,  # privileged: sees every road user (the data-collection teacher)
+    "expert_ego": _expert_ego,  # the expert limited to its own raster: the ego-only information bound
+}

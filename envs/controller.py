@@ -2,7 +2,8 @@
 
 A plan is 10 waypoints 0.2 s apart in the ego frame at planning time. The follower fixes them in the
 world when the plan arrives and, at every simulation tick, (1) reads the speed the plan asks for at the
-current time along it, tracked by a speed PID on acceleration, and (2) steers towards an aim point on
+current time along it (progress along the vehicle's heading, so waypoint noise averages out), tracked by a
+speed PID on acceleration, and (2) steers towards an aim point on
 the plan a speed-dependent distance ahead, with a turn PID on the heading error to that point.
 """
 
@@ -82,12 +83,20 @@ class WaypointFollower:
         self._world_path = frame_to_world(path, pose)  # (T_f + 1, 2): the start point, then waypoints
         self._t = 0.0
 
-    def desired_speed(self) -> float:
-        """Speed the plan asks for at the current time: the mean speed between consecutive waypoints
-        around ``t``. The segment from the vehicle to the first waypoint is left out, as TCP does, so a
-        lateral offset from the plan does not read as a speed demand."""
+    def desired_speed(self, heading: float) -> float:
+        """Speed the plan asks for at the current time: the mean progress per ``POLICY_DT`` between
+        consecutive waypoints around ``t``, measured along the vehicle's current ``heading`` [rad].
+
+        Signed progress rather than segment length: zero-mean noise on the waypoints (a learned planner's
+        jitter, PPO's exploration) then averages out, where the length of a noisy segment is biased upwards
+        and a noisy stop plan would read as a crawl (|noise| / 0.2 s). A plan pointing backwards asks for
+        a negative speed, i.e. a stop. On the expert's smooth plans the two readings agree up to the
+        cosine of the small angle between heading and path. The segment from the vehicle to the first
+        waypoint is left out, as TCP does, so a lateral offset from the plan does not read as a speed demand.
+        """
         wps = self._world_path[1:]
-        seg = np.linalg.norm(np.diff(wps, axis=0), axis=1) / POLICY_DT  # (T_f - 1,) [m/s]
+        forward = np.array([math.cos(heading), math.sin(heading)])
+        seg = np.diff(wps, axis=0) @ forward / POLICY_DT  # (T_f - 1,) [m/s] progress along the heading
         i = min(int(self._t / POLICY_DT), len(seg) - 1)
         return float(seg[i: i + 2].mean())
 
@@ -96,7 +105,7 @@ class WaypointFollower:
         if self._world_path is None:
             return {"steering": 0.0, "acceleration": -min(self.cfg.max_brake, speed / self.sim_dt)}
         cfg = self.cfg
-        v_des = self.desired_speed()
+        v_des = self.desired_speed(pose[2])
         if v_des < cfg.stop_speed:
             accel = -min(cfg.max_brake, max(speed, 0.0) / self.sim_dt)
             self.speed_pid.reset()

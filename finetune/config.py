@@ -17,7 +17,7 @@ class PPOConfig:
     clip_epsilon: float = 0.2
     gamma: float = 0.99
     lmbda: float = 0.95  # GAE lambda
-    lr: float = 1e-6  # planner decoder + routers (Adam); the KL per step grows as (lr / init_std)^2
+    lr: float = 1e-5  # planner decoder + routers (Adam); the KL per step grows as (lr / init_std)^2
     std_lr: float = 3e-4  # the waypoint log-std
     critic_lr: float = 1e-3
     entropy_coeff: float = 0.0
@@ -26,9 +26,9 @@ class PPOConfig:
     normalize_advantage: bool = True  # over the live vehicles of the batch
     max_grad_norm: float = 1.0  # clipped separately for the policy and the critic parameters
     target_kl: float = 0.05  # stop an iteration's update at the first minibatch whose approx KL exceeds it (0 = off)
-    init_std: float = 0.02  # [m] initial std of every waypoint coordinate. Small on purpose: the follower reads
-    # speed from the norm of waypoint spacings, so isotropic noise of std s turns a stop plan into a creep at
-    # about 8.9 s m/s (0.9 m/s at s = 0.1 m, above its 0.3 m/s stop threshold: no vehicle ever waits)
+    init_std: float = 0.1  # [m] initial std of every waypoint coordinate. The follower reads a plan's speed as
+    # progress along the vehicle's heading, so zero-mean noise averages out (with the older segment-length
+    # reading, noise of std s turned a stop plan into a creep of ~8.9 s m/s, which forced s = 0.02 m)
     bootstrap_truncated: bool = False  # bootstrap V(next) at the 30 s time limit (False: the route's return ends)
     learn_std: bool = True
     anchor: str = "l1"  # penalty toward the imitation policy's waypoints: none, l1 or kl

@@ -11,17 +11,17 @@ channel:
   pose_noise: 0.2
 train_seed_start: 0
 train_seed_end: 10000
-frames_per_batch: 400
+frames_per_batch: 1200  # ~35 s of 2-worker collection: rollout DS over ~30 finished routes
 total_frames: 0
 max_minutes: 60.0
 workers: 2
 ppo:
   epochs: 4
   minibatch_size: 64
-  lr: 1.0e-6
+  lr: 1.0e-5
   target_kl: 0.05
   critic_lr: 1.0e-3
-  init_std: 0.02
+  init_std: 0.1  # [m]: usable since the follower reads speed as progress along the heading
   anchor: l1
   anchor_coeff: 0.1
   critic_warmup: 1

@@ -13,7 +13,8 @@ total_frames: 0
 max_minutes: 5.0
 workers: 2
 ppo:
-  lr: 1.0e-6
+  lr: 1.0e-5
+  init_std: 0.1
   target_kl: 0.05
 eval_config: default
 eval_benchmark: default

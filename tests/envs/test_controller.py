@@ -60,3 +60,22 @@ def test_turning_plan_tracks_a_circle():
     assert err[15:].max() < 0.5  # [m] radial error once settled
     swept = math.atan2(positions[-1, 1] - centre[1], positions[-1, 0] - centre[0]) - math.atan2(-radius, 0)
     assert swept > 1.5  # it actually turned (rad)
+
+
+def test_noisy_stop_plan_does_not_creep():
+    """Zero-mean waypoint noise (a learned planner's jitter, PPO's exploration) must not read as a speed: the
+    follower measures progress along the heading, so a stop plan with 0.2 m of noise per coordinate stays put
+    (the length of noisy segments would read ~1.8 m/s and creep)."""
+    rng = np.random.default_rng(0)
+    traj = _drive(lambda pose: rng.normal(0.0, 0.2, (10, 2)), 6.0, speed0=0.0)
+    positions = np.array([p for p, _ in traj])
+    assert np.linalg.norm(positions[-1] - positions[0]) < 1.0  # [m] over 6 s
+
+
+def test_noisy_straight_plan_keeps_its_mean_speed():
+    v = 6.0
+    rng = np.random.default_rng(1)
+    traj = _drive(lambda pose: np.stack([np.arange(1, 11) * 0.2 * v, np.zeros(10)], 1) + rng.normal(0.0, 0.2, (10, 2)),
+                  6.0, speed0=v)
+    speeds = np.array([s for _, s in traj])
+    assert abs(speeds[15:].mean() - v) < 0.5  # [m/s]

@@ -68,5 +68,5 @@ POLICIES: dict[str, Callable[[], Policy]] = {
     "idle": IdlePolicy,
     "route": RoutePolicy,
     "expert": _expert,  # privileged: sees every road user (the data-collection teacher)
-    "expert_ego": _expert_ego,  # the expert limited to its own raster: the ego-only information bound
+    "expert_ego": _expert_ego,  # the expert limited to its own raster: what ego-only information allows
 }

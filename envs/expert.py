@@ -106,8 +106,9 @@ class ExpertPolicy:
         sig, pts, v_ref = self._path(me.route, s0)
         # the speed allowed now: every curve ahead reachable with comfortable braking
         v0 = float(np.min(np.sqrt(v_ref**2 + 2 * cfg.comfort_decel * np.maximum(sig - s0 - 3.0, 0.0))))
-        leaders = self._leaders(env, me, sig, pts)
-        leaders += self._conflicts(env, agent, me, sig, pts, v)
+        others = self._others(env, agent)  # once per plan: leaders and conflicts examine the same road users
+        leaders = self._leaders(me, sig, pts, others)
+        leaders += self._conflicts(env, agent, me, sig, pts, v, others)
         # roll IDM forward over the plan horizon; leaders keep their speed along the path
         s, speed, waypoints = s0, v, []
         t = 0.0
@@ -123,14 +124,16 @@ class ExpertPolicy:
             waypoints.append(me.route.point_at(s))
         return world_to_frame(np.array(waypoints), env._pose(ego)).astype(np.float32)
 
-    def _others(self, env, ego):
+    def _others(self, env, agent: str) -> list:
+        """The road users ``agent`` plans around: all of them (privileged); subclasses may restrict it."""
+        ego = env.vehicles[agent].ego
         return [o for o in env.world.road.vehicles if o is not ego]
 
-    def _leaders(self, env, me, sig, pts) -> list[tuple[float, float, float]]:
+    def _leaders(self, me, sig, pts, others: list) -> list[tuple[float, float, float]]:
         """Objects on the own path ahead: (arclength of their centre, speed along path, bumper offset)."""
         ego, cfg = me.ego, self.cfg
         out = []
-        for o in self._others(env, ego):
+        for o in others:
             d = box_distance(pts, o)  # (K,) from the path to the object's footprint
             k = int(np.argmin(d))
             if d[k] > ego.WIDTH / 2 + cfg.lateral_margin or self._behind(ego, o):
@@ -165,7 +168,7 @@ class ExpertPolicy:
             return np.array(o.predict_trajectory_constant_speed(times)[0])
         return o.position + times[:, None] * o.velocity
 
-    def _conflicts(self, env, agent, me, sig, pts, v) -> list[tuple[float, float, float]]:
+    def _conflicts(self, env, agent, me, sig, pts, v, others: list) -> list[tuple[float, float, float]]:
         """Virtual stops before conflict zones that another road user will occupy when we would."""
         cfg = self.cfg
         ego = me.ego
@@ -173,7 +176,7 @@ class ExpertPolicy:
         ego_names = {id(w.ego): name for name, w in env.vehicles.items()}
         my_priority = self._priority(env, agent)
         stops = []
-        for o in self._others(env, ego):
+        for o in others:
             if o.crashed or o.speed < cfg.moving_speed or self._behind(ego, o):
                 continue
             name = ego_names.get(id(o))
@@ -237,9 +240,5 @@ class EgoViewExpert(ExpertPolicy):
     and never labels data; it is a diagnostic of benchmarks (is the RSU needed here?), not a teacher.
     """
 
-    def plan(self, env, agent: str) -> np.ndarray:
-        self._agent_of = {id(w.ego): name for name, w in env.vehicles.items()}
-        return super().plan(env, agent)
-
-    def _others(self, env, ego):
-        return seen_objects(env, self._agent_of[id(ego)])
+    def _others(self, env, agent: str) -> list:
+        return seen_objects(env, agent)

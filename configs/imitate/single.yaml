@@ -22,7 +22,7 @@ eval_config: default
 eval_benchmark: default
 eval_workers: 2
 # Two DAgger rounds after the behaviour-cloning epochs: best.pt drives (the expert takes 30 % of the 2 s
-# segments), the expert labels the states reached (60 episodes per round), training continues for 2 epochs on all data so far.
+# segments), the expert labels the states reached, training continues for 2 epochs on all data so far.
 dagger:
   rounds: 2
   episodes: 60

@@ -3,28 +3,116 @@
 ``python -m d2p_rl.report LABEL=PATH [LABEL=PATH ...] [--out FILE.md]`` prints a Markdown table of DS,
 RC, IS, completion rate and collisions overall and per scenario; ``make demo`` uses it for the
 before/after (imitation vs PPO fine-tuning) table.
+
+``--paired`` adds, for every policy after the first, its per-route difference from the first on the same
+routes (from the ``routes.csv`` beside each summary): mean, standard error and 95 % interval, overall and
+per scenario. Two planners on one benchmark share every route's seed, so the paired difference cancels
+the route-to-route spread that dominates the standard error of each DS on its own. The vehicles of one
+episode share a scene, so the standard error is clustered by episode rather than treating every vehicle as
+independent.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import math
+from collections import defaultdict
 from pathlib import Path
+
+ROUTE_KEY = ("scenario", "seed", "episode", "vehicle")
+"""Columns of ``routes.csv`` that name one vehicle route of a benchmark."""
+
+
+def summary_path(item: str) -> tuple[str, Path]:
+    """``LABEL=PATH`` (or ``PATH``, labelled by its folder) -> (label, path to summary.json)."""
+    label, sep, path = item.partition("=")
+    p = Path(path if sep else item)
+    if not sep:
+        label = p.name if p.is_dir() else p.parent.name
+    return label, p / "summary.json" if p.is_dir() else p
 
 
 def load_summaries(items: list[str]) -> dict[str, dict]:
     out = {}
     for item in items:
-        label, sep, path = item.partition("=")
-        if not sep:
-            label, path = Path(item).parent.name, item
-        p = Path(path)
-        if p.is_dir():
-            p = p / "summary.json"
+        label, p = summary_path(item)
         if not p.is_file():
             raise SystemExit(f"report: no summary at {p}")
         out[label] = json.loads(p.read_text())
     return out
+
+
+def load_routes(summary: Path) -> dict[tuple[str, ...], dict[str, str]]:
+    """The ``routes.csv`` beside ``summary`` keyed by (scenario, seed, episode, vehicle)."""
+    path = summary.parent / "routes.csv"
+    if not path.is_file():
+        raise SystemExit(f"report --paired: no routes.csv beside {summary}")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    missing = [k for k in ROUTE_KEY if rows and k not in rows[0]]
+    if missing:
+        raise SystemExit(f"report --paired: {path} lacks the columns {missing}")
+    return {tuple(r[k] for k in ROUTE_KEY): r for r in rows}
+
+
+def paired_difference(base: dict[tuple[str, ...], dict[str, str]], other: dict[tuple[str, ...], dict[str, str]],
+                      metric: str = "ds") -> dict[str, dict[str, float]]:
+    """Per-route ``other - base`` of ``metric`` over the routes both ran without error, overall (``"all"``) and
+    per scenario: ``n`` routes, ``base`` and ``other`` means, ``mean`` difference, its standard error clustered
+    by episode (the vehicles of one scene are not independent) and the 95 % normal interval ``lo``-``hi``.
+
+    Both evaluations must cover the same routes (the same benchmark, episodes and vehicles): a difference over
+    different routes is not paired, so a mismatch raises and names the routes only one side has.
+    """
+    only = sorted(set(base) ^ set(other))
+    if only:
+        raise ValueError(f"paired comparison needs the same routes on both sides; {len(only)} route(s) are on one "
+                         f"side only, e.g. {only[:3]} (same benchmark and episodes?)")
+    groups: dict[str, list[tuple[tuple[str, ...], float, float]]] = defaultdict(list)
+    for key in sorted(base):
+        a, b = base[key], other[key]
+        if a.get("error") or b.get("error"):
+            continue
+        x, y = float(a[metric]), float(b[metric])
+        groups["all"].append((key, x, y))
+        groups[key[0]].append((key, x, y))
+    out = {}
+    for name, items in groups.items():
+        n = len(items)
+        d = [y - x for _, x, y in items]
+        mean = sum(d) / n
+        clusters: dict[tuple[str, ...], float] = defaultdict(float)
+        for (key, _, _), di in zip(items, d):
+            clusters[key[:3]] += di - mean  # one cluster per episode: (scenario, seed, episode)
+        c = len(clusters)
+        se = math.sqrt(sum(v * v for v in clusters.values()) * c / (c - 1)) / n if c > 1 else math.nan
+        out[name] = {"n": n, "episodes": c, "base": sum(x for _, x, _ in items) / n,
+                     "other": sum(y for _, _, y in items) / n, "mean": mean, "se": se,
+                     "lo": mean - 1.96 * se, "hi": mean + 1.96 * se}
+    return out
+
+
+def paired_table(items: list[str], metric: str = "ds") -> str:
+    """Markdown: the paired difference of every policy after the first from the first, overall and per scenario."""
+    (base_label, base_path), *others = [summary_path(i) for i in items]
+    if not others:
+        raise SystemExit("report --paired: give at least two summaries (the first is the baseline)")
+    base = load_routes(base_path)
+    lines = [f"| policy | vs | scenario | routes | {metric} base | {metric} policy | difference | SE | 95 % interval |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for label, path in others:
+        try:
+            diff = paired_difference(base, load_routes(path), metric)
+        except ValueError as err:
+            raise SystemExit(f"report --paired: {label} vs {base_label}: {err}") from None
+        for scen in ["all", *sorted(k for k in diff if k != "all")]:
+            r = diff[scen]
+            name = "**all**" if scen == "all" else scen
+            lines.append(f"| {label} | {base_label} | {name} | {r['n']} | {r['base']:.2f} | {r['other']:.2f} | "
+                         f"{r['mean']:+.2f} | {r['se']:.2f} | [{r['lo']:+.2f}, {r['hi']:+.2f}] |")
+    return "\n".join(lines)
 
 
 def table(summaries: dict[str, dict]) -> str:
@@ -48,8 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m d2p_rl.report", description=__doc__.splitlines()[0])
     parser.add_argument("summaries", nargs="+", help="LABEL=PATH to a summary.json (or its folder)")
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this Markdown file")
+    parser.add_argument("--paired", action="store_true",
+                        help="add the per-route difference of every policy from the first (routes.csv beside each)")
+    parser.add_argument("--metric", default="ds", choices=["ds", "rc", "is"], help="metric of --paired")
     args = parser.parse_args(argv)
     text = table(load_summaries(args.summaries))
+    if args.paired:
+        text += "\n\n" + paired_table(args.summaries, args.metric)
     print(text)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -14,3 +14,56 @@ def test_table_rows(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| before | **all** | 4 | 50.00 | 80.00 | 0.700 | 0.50 | 1 |" in out
     assert "vru_emerging" in out and (tmp_path / "t.md").read_text().strip() == table({"before": s}).strip()
+
+
+def _write_eval(folder, rows):
+    """An evaluate output folder: summary.json + routes.csv with the given (scenario, seed, vehicle, ds) rows."""
+    import csv
+
+    folder.mkdir()
+    (folder / "summary.json").write_text(json.dumps({"ds": 0.0, "rc": 0.0, "is": 1.0, "n_routes": len(rows)}))
+    with open(folder / "routes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["scenario", "seed", "episode", "vehicle", "ds", "rc", "is", "error"])
+        w.writeheader()
+        for scen, seed, veh, ds, *err in rows:
+            w.writerow({"scenario": scen, "seed": seed, "episode": 0, "vehicle": veh, "ds": ds, "rc": ds, "is": 1.0,
+                        "error": err[0] if err else ""})
+
+
+def test_paired_difference_matches_a_manual_computation(tmp_path):
+    import math
+
+    import pytest
+
+    from d2p_rl.report import load_routes, paired_difference
+
+    base = [("a", 1, "v0", 50.0), ("a", 1, "v1", 70.0), ("a", 2, "v0", 40.0), ("b", 3, "v0", 90.0),
+            ("b", 4, "v0", 10.0, "RuntimeError: boom")]
+    new = [("a", 1, "v0", 60.0), ("a", 1, "v1", 90.0), ("a", 2, "v0", 40.0), ("b", 3, "v0", 80.0),
+           ("b", 4, "v0", 99.0)]
+    _write_eval(tmp_path / "base", base)
+    _write_eval(tmp_path / "new", new)
+    diff = paired_difference(load_routes(tmp_path / "base" / "summary.json"),
+                             load_routes(tmp_path / "new" / "summary.json"))
+    # the failed route (b, 4) is left out on both sides; differences +10, +20, 0, -10 in 3 episodes
+    d = [10.0, 20.0, 0.0, -10.0]
+    mean = sum(d) / 4
+    clusters = [10 + 20 - 2 * mean, 0 - mean, -10 - mean]  # episode (a, 1) holds two vehicles
+    se = math.sqrt(sum(c * c for c in clusters) * 3 / 2) / 4
+    assert diff["all"]["n"] == 4 and diff["all"]["episodes"] == 3
+    assert diff["all"]["mean"] == pytest.approx(mean) and diff["all"]["se"] == pytest.approx(se)
+    assert diff["all"]["base"] == pytest.approx(62.5) and diff["all"]["other"] == pytest.approx(67.5)
+    assert diff["all"]["lo"] == pytest.approx(mean - 1.96 * se)
+    assert diff["a"]["mean"] == pytest.approx(10.0) and diff["b"]["n"] == 1 and math.isnan(diff["b"]["se"])
+
+
+def test_paired_needs_the_same_routes(tmp_path, capsys):
+    import pytest
+
+    _write_eval(tmp_path / "base", [("a", 1, "v0", 50.0), ("a", 2, "v0", 50.0)])
+    _write_eval(tmp_path / "other", [("a", 1, "v0", 60.0), ("a", 3, "v0", 60.0)])
+    with pytest.raises(SystemExit, match="same routes"):
+        main([f"base={tmp_path / 'base'}", f"other={tmp_path / 'other'}", "--paired"])
+    _write_eval(tmp_path / "same", [("a", 1, "v0", 60.0), ("a", 2, "v0", 70.0)])
+    assert main([f"base={tmp_path / 'base'}", f"same={tmp_path / 'same'}", "--paired"]) == 0
+    assert "| same | base | **all** | 2 | 50.00 | 65.00 | +15.00 |" in capsys.readouterr().out

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, check_choice, check_range, to_dict, to_yaml
 from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
+from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
@@ -54,6 +55,7 @@ from d2p_rl.imitation.dataset import (
     MIN_ARC,
     discover_episodes,
     episode_dir,
+    follower_version,
     load_manifest,
 )
 
@@ -458,7 +460,8 @@ def versions() -> dict[str, str]:
             return "unknown"
 
     return {"d2p_rl": dist("d2p-rl"), "torch": torch.__version__, "tensordict": tensordict.__version__,
-            "highway-env": dist("highway-env"), "numpy": np.__version__, "python": platform.python_version()}
+            "highway-env": dist("highway-env"), "numpy": np.__version__, "python": platform.python_version(),
+            "follower": str(FOLLOWER_VERSION)}
 
 
 def _schema(labels: str) -> dict:
@@ -589,6 +592,10 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     if has_dataset:
         previous = load_manifest(root)
         _check_resumable(previous, cfg, root)
+        if follower_version(previous) != str(FOLLOWER_VERSION):
+            raise ConfigError(f"--resume: {root} was collected with follower version {follower_version(previous)}, "
+                              f"this code drives with version {FOLLOWER_VERSION}; the episodes would not match: "
+                              "collect into a new --out")
         created = previous.get("created", created)
     (root / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
     for leftover in (root / EPISODES_DIR).glob(".*.tmp-*"):

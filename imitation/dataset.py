@@ -98,6 +98,12 @@ def episode_dir(root: Path, index: int) -> Path:
     return Path(root) / EPISODES_DIR / f"{index:06d}"
 
 
+def follower_version(manifest: dict) -> str:
+    """The waypoint-follower version a dataset was collected with (``envs.controller.FOLLOWER_VERSION``);
+    manifests written before it was recorded are version 1."""
+    return str(manifest.get("versions", {}).get("follower", "1"))
+
+
 def load_manifest(root: Path | str) -> dict:
     """The dataset's ``manifest.json`` (written when collection starts, updated after every episode)."""
     path = Path(root) / MANIFEST
@@ -164,6 +170,7 @@ class ExpertDataset(Dataset):
                  episodes: Sequence[int] | None = None) -> None:
         self.root = Path(root)
         self.manifest = load_manifest(self.root)
+        self.follower_version = follower_version(self.manifest)
         self.labels = str(self.manifest.get("config", {}).get("labels", "future"))
         if exclude_status is None:
             exclude_status = () if self.labels == "plan" else ("crashed",)
@@ -352,9 +359,14 @@ class ConcatExpertDataset(Dataset):
         for d in datasets[1:]:
             if d.scenario_names != names:
                 raise ValueError(f"{d.root}: scenario names {d.scenario_names} differ from {datasets[0].root}: {names}")
+            if d.follower_version != datasets[0].follower_version:
+                raise ValueError(f"{d.root} was collected with follower version {d.follower_version}, "
+                                 f"{datasets[0].root} with {datasets[0].follower_version}: the same plans drive "
+                                 "differently under the two, so their samples do not mix (collect again)")
         self.datasets = list(datasets)
         self.scenario_names = list(names)
         self.manifest = datasets[0].manifest
+        self.follower_version = datasets[0].follower_version
         self._starts = np.cumsum([0] + [len(d) for d in datasets])
         self.route_ids = torch.cat([d.route_ids + k * ROUTE_BLOCK for k, d in enumerate(datasets)])
         self.scenario = torch.cat([d.scenario for d in datasets])

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from datetime import datetime
@@ -37,6 +38,7 @@ from tqdm import tqdm
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
 from d2p_rl.config import check_choice, check_range, load_config, to_dict, to_yaml
+from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.losses import (
     ade_fde,
@@ -512,6 +514,10 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     # data -------------------------------------------------------------------------------------------
     parts = [ExpertDataset(r, min_future=cfg.min_future) for r in roots]
     dataset = parts[0] if len(parts) == 1 else ConcatExpertDataset(parts)
+    if dataset.follower_version != str(FOLLOWER_VERSION) and ddp.main:
+        warnings.warn(f"{roots[0]} was collected with follower version {dataset.follower_version}; this code "
+                      f"drives with version {FOLLOWER_VERSION}, so the planner learns plans for another follower "
+                      "than the one its closed-loop evaluation uses (collect the data again to match)", stacklevel=2)
     if len(dataset) == 0:
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)

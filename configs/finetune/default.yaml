@@ -1,6 +1,6 @@
 # d2p-rl finetune --algo ppo --checkpoint PATH: PPO on the AR decoder and MoE routers, an hour on a laptop CPU.
 # Training env = the conditions of configs/evaluate/default (3 vehicles, 200 ms latency, 10 % loss, 0.2 pose
-# noise), every scenario, seeds [0, 10000); evaluation on the held-out default benchmark (seeds >= 10000).
+# noise), every scenario, seeds [0, 10000); evaluation on held-out routes (seeds >= 10000).
 algo: ppo
 env:
   n_vehicles: 3
@@ -26,7 +26,9 @@ ppo:
   anchor_coeff: 0.1
   critic_warmup: 1
 eval_config: default
-eval_benchmark: default
+# Checkpoints are chosen on the 300-route full benchmark (seeds 20000+, ~1.5 min per evaluation here): a DS on
+# the 60-route default benchmark has a standard error of ~4, and the two disagreed by 10 DS on one checkpoint.
+eval_benchmark: full
 eval_workers: 2
-eval_every: 10
+eval_every: 20
 eval_at_start: true

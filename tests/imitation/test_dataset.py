@@ -190,3 +190,37 @@ def test_column_reads_per_frame_fields_without_rasters(tmp_path):
     assert col.shape == (3, 4)
     for j, i in enumerate(idx):
         assert (col[j] == ds[i]["curvature"].numpy()).all()
+
+
+def _as_follower_version(root, version):
+    """Rewrite a dataset's manifest as if collected with another follower version (None: before it was recorded)."""
+    import json
+
+    path = root / "manifest.json"
+    manifest = json.loads(path.read_text())
+    if version is None:
+        manifest["versions"].pop("follower")
+    else:
+        manifest["versions"]["follower"] = version
+    path.write_text(json.dumps(manifest))
+
+
+def test_follower_version_is_recorded_and_datasets_of_two_versions_do_not_mix(dataset_root, tmp_path):
+    from d2p_rl.config import ConfigError
+    from d2p_rl.envs.controller import FOLLOWER_VERSION
+
+    ds = ExpertDataset(dataset_root)
+    assert ds.follower_version == str(FOLLOWER_VERSION)
+    old = tmp_path / "old"
+    shutil.copytree(dataset_root, old)
+    _as_follower_version(old, None)  # manifests from before the version was recorded are version 1
+    assert ExpertDataset(old).follower_version == "1"
+    assert ConcatExpertDataset([ds, ExpertDataset(dataset_root)]).follower_version == str(FOLLOWER_VERSION)
+    with pytest.raises(ValueError, match="follower version 1"):
+        ConcatExpertDataset([ds, ExpertDataset(old)])
+    cfg = merge_config(CollectConfig, {"episodes": 4, "seed": 2, "scenarios": ["dense_traffic", "unprotected_left"],
+                                       "env": {"n_vehicles": 3, "duration": 3.0}, "latency_ms": [200, 400],
+                                       "packet_loss": [0.0, 0.5], "pose_noise": [0.0, 0.6], "labels": "future",
+                                       "perturb": {"prob": 0.0}}, origin="test")
+    with pytest.raises(ConfigError, match="follower version 1"):
+        collect(cfg, out=old, resume=True)  # resuming would append episodes driven by another follower

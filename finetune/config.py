@@ -15,7 +15,8 @@ class PPOConfig:
     epochs: int = 4  # passes over each collected batch
     minibatch_size: int = 64  # [frames] per optimiser step (every frame holds all vehicles)
     clip_epsilon: float = 0.2
-    gamma: float = 0.99
+    gamma: float = 1.0  # undiscounted: the DS-delta rewards sum to DS / 100 only then; a discount also pays for
+    # arriving early, which DS does not (with 0.99 PPO traded crashes for speed: README, PPO fine-tuning)
     lmbda: float = 0.95  # GAE lambda
     lr: float = 1e-5  # planner decoder + routers (Adam); the KL per step grows as (lr / init_std)^2
     std_lr: float = 3e-4  # the waypoint log-std

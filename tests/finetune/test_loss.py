@@ -166,3 +166,23 @@ def test_config_errors_name_the_field():
         PPOConfig(anchor="l2")
     with pytest.raises(ValueError, match="train_seed_end"):
         FinetuneConfig(train_seed_start=5, train_seed_end=5)
+
+
+def test_default_discount_makes_the_objective_the_driving_score(setup, departure_rollout):
+    """The reward (DS_t - DS_{t-1}) / 100 sums to a route's DS / 100 only undiscounted: with the default gamma
+    (and lambda = 1, i.e. Monte Carlo) the value target of a route's first step is exactly its final DS / 100.
+    With gamma < 1 the target would also pay for arriving early, which the DS does not."""
+    algo = _ppo(setup, lmbda=1.0)
+    assert PPOConfig().gamma == 1.0
+    batch = departure_rollout.clone()
+    with torch.no_grad():
+        algo.loss.value_estimator(batch)
+    mask = batch["vehicle", "mask"]
+    end = mask & batch["next", "vehicle", "done"].squeeze(-1)
+    t_end = int(end[:, 0].nonzero()[0])  # vehicle_0's route: steps 0 .. t_end, ended by a deviation
+    ds = float(batch["next", "vehicle", "info", "ds"][t_end, 0])
+    assert ds > 0  # progress was rewarded over several steps, so a discount would change the sum
+    rewards = batch["next", "vehicle", "reward"][: t_end + 1, 0].sum()
+    torch.testing.assert_close(rewards, torch.tensor(ds / 100.0), atol=1e-5, rtol=0)
+    torch.testing.assert_close(batch["vehicle", "value_target"][0, 0].squeeze(), torch.tensor(ds / 100.0),
+                               atol=1e-5, rtol=0)

@@ -17,10 +17,10 @@ import numpy as np
 from d2p_rl.geometry import frame_to_world, world_to_frame
 from d2p_rl.spaces import POLICY_DT
 
-FOLLOWER_VERSION = 2
+FOLLOWER_VERSION = "2"
 """Version of how a plan becomes motion, recorded in every dataset manifest (``versions["follower"]``): the
 same plan drives differently under another version, so data and planners of two versions do not mix.
-1: speed read from waypoint segment lengths; 2: progress along the vehicle's heading (:meth:`desired_speed`)."""
+"1": speed read from waypoint segment lengths; "2": progress along the vehicle's heading (:meth:`desired_speed`)."""
 
 
 @dataclass

@@ -461,7 +461,7 @@ def versions() -> dict[str, str]:
 
     return {"d2p_rl": dist("d2p-rl"), "torch": torch.__version__, "tensordict": tensordict.__version__,
             "highway-env": dist("highway-env"), "numpy": np.__version__, "python": platform.python_version(),
-            "follower": str(FOLLOWER_VERSION)}
+            "follower": FOLLOWER_VERSION}
 
 
 def _schema(labels: str) -> dict:
@@ -536,7 +536,12 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 
 def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
-    """Resuming must not mix episodes of two configurations: everything but ``episodes`` must match."""
+    """Resuming must not mix episodes of two configurations: everything but ``episodes`` must match, and the
+    follower that drove the plans must be this code's."""
+    if follower_version(manifest) != FOLLOWER_VERSION:
+        raise ConfigError(f"--resume: {root} was collected with follower version {follower_version(manifest)}, "
+                          f"this code drives with version {FOLLOWER_VERSION}; the episodes would not match: "
+                          "collect into a new --out")
     old = _flatten(manifest["config"])
     new = _flatten(json.loads(json.dumps(to_dict(cfg))))
     free = {"episodes", "workers"}  # neither shapes an episode
@@ -592,10 +597,6 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     if has_dataset:
         previous = load_manifest(root)
         _check_resumable(previous, cfg, root)
-        if follower_version(previous) != str(FOLLOWER_VERSION):
-            raise ConfigError(f"--resume: {root} was collected with follower version {follower_version(previous)}, "
-                              f"this code drives with version {FOLLOWER_VERSION}; the episodes would not match: "
-                              "collect into a new --out")
         created = previous.get("created", created)
     (root / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
     for leftover in (root / EPISODES_DIR).glob(".*.tmp-*"):

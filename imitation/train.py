@@ -514,7 +514,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     # data -------------------------------------------------------------------------------------------
     parts = [ExpertDataset(r, min_future=cfg.min_future) for r in roots]
     dataset = parts[0] if len(parts) == 1 else ConcatExpertDataset(parts)
-    if dataset.follower_version != str(FOLLOWER_VERSION) and ddp.main:
+    if dataset.follower_version != FOLLOWER_VERSION and ddp.main:
         warnings.warn(f"{roots[0]} was collected with follower version {dataset.follower_version}; this code "
                       f"drives with version {FOLLOWER_VERSION}, so the planner learns plans for another follower "
                       "than the one its closed-loop evaluation uses (collect the data again to match)", stacklevel=2)

@@ -3,7 +3,7 @@
 # Sized for <= 30 minutes on the 2-core CPU, dataset included (stage times in the README).
 model: [default]
 data: default
-epochs: 4
+epochs: 3
 batch_size: 64
 precision: auto  # bf16 autocast where native (AMX / AVX512-BF16 here, CUDA), else fp32; the head stays fp32
 in_memory: true  # the datasets in RAM (~61 kB per sample, ~4.5 GB after two DAgger rounds): vectorised batches
@@ -23,10 +23,11 @@ eval_config: default
 eval_benchmark: default
 eval_workers: 2
 # Two DAgger rounds after the behaviour-cloning epochs: best.pt drives (the expert takes 30 % of the 2 s
-# segments), the expert labels the states reached, training continues for 2 epochs on all data so far.
+# segments), the expert labels the states reached, training continues for 1 epoch on all data so far.
+# Session 6 budget: 3 BC epochs + 1 epoch per round on 80 episodes (was 4 + 2 on 60: 37.3 min).
 dagger:
   rounds: 2
-  episodes: 60
+  episodes: 80
   mix: 0.3
-  epochs: 2
-  lr_scale: 0.3
+  epochs: 1
+  lr_scale: 0.5

@@ -30,6 +30,8 @@ class PPOConfig:
     init_std: float = 0.1  # [m] initial std of every waypoint coordinate. The follower reads a plan's speed as
     # progress along the vehicle's heading, so zero-mean noise averages out (with the older segment-length
     # reading, noise of std s turned a stop plan into a creep of ~8.9 s m/s, which forced s = 0.02 m)
+    exploration: str = "iid"  # iid: fresh noise every policy step; held: noise redrawn every noise_hold steps
+    noise_hold: int = 10  # [policy steps] (10 = 2 s) how long held noise lasts
     bootstrap_truncated: bool = False  # bootstrap V(next) at the 30 s time limit (False: the route's return ends)
     learn_std: bool = True
     anchor: str = "l1"  # penalty toward the imitation policy's waypoints: none, l1 or kl
@@ -54,6 +56,10 @@ class PPOConfig:
         check_range("ppo.max_grad_norm", self.max_grad_norm, 0.0)
         check_range("ppo.target_kl", self.target_kl, 0.0)
         check_range("ppo.init_std", self.init_std, 0.01, 2.0)
+        from d2p_rl.finetune.modules import EXPLORATION
+
+        check_choice("ppo.exploration", self.exploration, sorted(EXPLORATION))
+        check_range("ppo.noise_hold", self.noise_hold, 1)
         check_choice("ppo.anchor", self.anchor, ["none", "l1", "kl"])
         check_range("ppo.anchor_coeff", self.anchor_coeff, 0.0)
         check_range("ppo.critic_warmup", self.critic_warmup, 0)

@@ -4,7 +4,8 @@
 (torchrl groups by the prefix before the last ``_``), writes ``("vehicle", "mask")`` (False once a
 vehicle's route ended: it left ``env.agents`` and its actions are ignored) and resets only when every
 agent is done. Transforms: :class:`~d2p_rl.finetune.features.PlannerFeatures` (frozen planner features,
-raw rasters dropped) and ``RewardSum`` (per-vehicle episode return).
+raw rasters dropped), ``RewardSum`` (per-vehicle episode return) and, for ``ppo.exploration = held``,
+:class:`HeldNoise` (the exploration noise the actor adds, redrawn every ``noise_hold`` steps).
 
 Seeds: every training episode is ``reset(seed=s)`` with ``s`` drawn from ``[seed_start, seed_end)`` by a
 generator keyed on (run seed, worker, resume round), the same way a benchmark route is ``reset(seed=route
@@ -18,11 +19,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.envs import Compose, RewardSum, TransformedEnv
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, RewardSum, Transform, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
+from d2p_rl import spaces as S
 from d2p_rl.config import merge_config
 from d2p_rl.finetune.features import GROUP, PlannerFeatures, PlannerSplit, freeze_for_finetuning
+from d2p_rl.finetune.modules import NOISE_KEY
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig
 
@@ -46,6 +50,48 @@ class SeededPettingZooWrapper(PettingZooWrapper):
         return self._env.reset(**kwargs)
 
 
+class HeldNoise(Transform):
+    """Writes ``("vehicle", "noise")``: standard-normal (n_vehicles, T_f, 2) noise, redrawn at every reset and
+    every ``hold`` steps, for :class:`~d2p_rl.finetune.modules.HeldNoiseNormal` (temporally correlated
+    exploration; see :mod:`d2p_rl.finetune.modules`). Its generator is seeded per worker stream."""
+
+    def __init__(self, hold: int, seed: int) -> None:
+        super().__init__(in_keys=[], out_keys=[NOISE_KEY])
+        if hold < 1:
+            raise ValueError(f"noise_hold={hold}: must be >= 1 policy step")
+        self.hold = hold
+        self.generator = torch.Generator().manual_seed(seed)
+        self._noise: torch.Tensor | None = None
+        self._age = 0
+
+    def _draw(self, n: int) -> torch.Tensor:
+        self._noise = torch.randn(n, S.T_FUTURE, 2, generator=self.generator)  # (n_vehicles, T_f, 2)
+        self._age = 0
+        return self._noise
+
+    def _reset(self, tensordict, tensordict_reset):
+        n = tensordict_reset.get((GROUP, "mask")).shape[-1]
+        tensordict_reset.set(NOISE_KEY, self._draw(n).clone())
+        return tensordict_reset
+
+    def _step(self, tensordict, next_tensordict):
+        self._age += 1
+        n = next_tensordict.get((GROUP, "mask")).shape[-1]
+        noise = self._draw(n) if self._noise is None or self._age >= self.hold else self._noise
+        next_tensordict.set(NOISE_KEY, noise.clone())
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        group = observation_spec[GROUP]
+        group["noise"] = Unbounded(shape=(group.shape[0], S.T_FUTURE, 2), dtype=torch.float32)
+        return observation_spec
+
+
+def noise_seed(seed: int, worker: int, round: int) -> int:
+    """The exploration-noise seed of one worker's stream (distinct from its episode-seed stream)."""
+    return int(np.random.SeedSequence([seed, worker, round, 1]).generate_state(1)[0])
+
+
 class EnvFactory:
     """Picklable env constructor for collector workers (spawned processes).
 
@@ -55,11 +101,12 @@ class EnvFactory:
 
     def __init__(self, env: dict, channel: dict, model_config: dict, model_state: dict[str, torch.Tensor],
                  seed_range: tuple[int, int], seed: int, worker: int = 0, round: int = 0,
-                 threads: int = 1) -> None:
+                 threads: int = 1, noise_hold: int = 0) -> None:
         self.env, self.channel = dict(env), dict(channel)
         self.model_config, self.model_state = model_config, model_state
         self.seed_range, self.seed, self.worker, self.round = tuple(seed_range), seed, worker, round
         self.threads = threads
+        self.noise_hold = noise_hold  # [policy steps] > 0 adds HeldNoise
 
     def __call__(self) -> TransformedEnv:
         from d2p_rl.envs import parallel_env
@@ -75,10 +122,11 @@ class EnvFactory:
         base = parallel_env(channel=self.channel, **self.env)
         wrapped = SeededPettingZooWrapper(base, use_mask=True, done_on_any=False, seed_range=self.seed_range,
                                           stream=(self.seed, self.worker, self.round))
-        return TransformedEnv(wrapped, Compose(
-            PlannerFeatures(PlannerSplit(planner)),
-            RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")]),
-        ))
+        transforms = [PlannerFeatures(PlannerSplit(planner)),
+                      RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")])]
+        if self.noise_hold:
+            transforms.append(HeldNoise(self.noise_hold, noise_seed(self.seed, self.worker, self.round)))
+        return TransformedEnv(wrapped, Compose(*transforms))
 
 
 def benchmark_seeds(benchmark: str, episodes: int = 1) -> set[int]:

@@ -7,6 +7,15 @@
   sum over the 20 coordinates); ``tanh_loc=False``: waypoints reach ~20 m and must not be squashed.
   In deterministic mode the action is the mean, i.e. exactly the planner's waypoints (what
   ``PlannerPolicy`` and ``d2p-rl evaluate`` drive with).
+- Exploration (``ppo.exploration``, :data:`EXPLORATION`): ``iid`` draws fresh noise at every policy step;
+  ``held`` adds noise that the env draws once per ``ppo.noise_hold`` steps (:class:`~d2p_rl.finetune.env.HeldNoise`)
+  and the actor reads from ``("vehicle", "noise")`` (:class:`HeldNoiseNormal`). The follower low-pass filters
+  a plan: it reads a speed from waypoints 1-3 and tracks it with a PID, so i.i.d. 0.2 s noise averages out
+  before it changes where the car goes and the return hardly depends on it (the policy gradient is mostly
+  noise). Held noise is a sustained perturbation (a plan ~0.35 m/s faster or slower, aimed a little aside,
+  for 2 s) whose effect on the route shows in the return: temporally correlated exploration, as gSDE (Raffin
+  et al. 2022) holds its noise matrix for n steps. The log-prob is the per-step marginal N(loc, scale), as
+  in gSDE, so the PPO ratio, KL and the anchor are unchanged; the deterministic mode is the mean either way.
 - Critic (:class:`VehicleCritic`): a small MLP of its own over the frozen planner features, not the
   planner's weights, so value learning cannot disturb the policy and the critic's input is stationary
   while the routers and decoder change. Input per vehicle: the masked mean of the frozen context tokens,
@@ -31,6 +40,7 @@ from d2p_rl import spaces as S
 from d2p_rl.finetune.features import CONTEXT_KEY, GROUP, MASK_KEY, RSU_GROUP, PlannerSplit, moe_key
 
 LOC_KEY = (GROUP, "loc")
+NOISE_KEY = (GROUP, "noise")
 SCALE_KEY = (GROUP, "scale")
 ACTION_KEY = (GROUP, "action")
 LOG_PROB_KEY = (GROUP, "action_log_prob")
@@ -64,15 +74,54 @@ class GaussianWaypoints(nn.Module):
         return loc, scale
 
 
-def build_actor(split: PlannerSplit, init_std: float, learn_std: bool = True) -> ProbabilisticActor:
+class HeldNoiseNormal(IndependentNormal):
+    """``IndependentNormal`` whose random sample is ``loc + scale * noise`` for a standard-normal ``noise`` drawn
+    outside (held by the env for several steps); density, entropy and mean are the Normal's."""
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, noise: torch.Tensor, **kwargs) -> None:
+        super().__init__(loc, scale, **kwargs)
+        if noise.shape != loc.shape:
+            raise ValueError(f"held exploration noise has shape {tuple(noise.shape)}, the waypoint mean "
+                             f"{tuple(loc.shape)}")
+        self.noise = noise
+
+    def rsample(self, sample_shape: torch.Size | tuple = ()) -> torch.Tensor:
+        if tuple(sample_shape):
+            raise ValueError("HeldNoiseNormal draws one sample (the env holds the noise); got sample_shape "
+                             f"{tuple(sample_shape)}")
+        base = self.base_dist
+        return base.loc + base.scale * self.noise.to(base.loc.dtype)
+
+    def sample(self, sample_shape: torch.Size | tuple = ()) -> torch.Tensor:
+        with torch.no_grad():
+            return self.rsample(sample_shape)
+
+
+EXPLORATION: dict[str, tuple[type, dict[str, tuple[str, ...]]]] = {
+    "iid": (IndependentNormal, {}),
+    "held": (HeldNoiseNormal, {"noise": NOISE_KEY}),
+}
+"""Exploration name -> (distribution class, extra distribution inputs read from the td)."""
+
+
+def uses_held_noise(exploration: str) -> bool:
+    """Whether the env must write ``("vehicle", "noise")`` (:class:`~d2p_rl.finetune.env.HeldNoise`)."""
+    return NOISE_KEY in EXPLORATION[exploration][1].values()
+
+
+def build_actor(split: PlannerSplit, init_std: float, learn_std: bool = True, exploration: str = "iid"
+                ) -> ProbabilisticActor:
     """The vehicle group's stochastic policy over the planner (see the module docstring)."""
+    if exploration not in EXPLORATION:
+        raise ValueError(f"exploration={exploration!r}; allowed: {', '.join(EXPLORATION)}")
+    dist_class, extra = EXPLORATION[exploration]
     net = GaussianWaypoints(split, init_std, learn_std)
     module = TensorDictModule(net, in_keys=feature_keys(split), out_keys=[LOC_KEY, SCALE_KEY])
     return ProbabilisticActor(
         module,
-        in_keys={"loc": LOC_KEY, "scale": SCALE_KEY},
+        in_keys={"loc": LOC_KEY, "scale": SCALE_KEY, **extra},
         out_keys=[ACTION_KEY],
-        distribution_class=IndependentNormal,
+        distribution_class=dist_class,
         distribution_kwargs={"event_dim": 2, "tanh_loc": False},
         return_log_prob=True,
         log_prob_key=LOG_PROB_KEY,

@@ -50,7 +50,7 @@ from d2p_rl.finetune.algorithms import AlgoContext, OnPolicyAlgorithm, build_alg
 from d2p_rl.finetune.config import FinetuneConfig
 from d2p_rl.finetune.env import EnvFactory, check_disjoint_seeds
 from d2p_rl.finetune.features import GROUP, PlannerSplit, freeze_for_finetuning
-from d2p_rl.finetune.modules import build_actor, build_critic, build_policy
+from d2p_rl.finetune.modules import build_actor, build_critic, build_policy, uses_held_noise
 from d2p_rl.imitation.losses import router_stats
 from d2p_rl.imitation.train import MetricsLog
 from d2p_rl.model import build_planner
@@ -97,8 +97,10 @@ def env_factories(cfg: FinetuneConfig, planner: Planner, model_config: dict, rou
     """One env constructor per collector worker; each draws its episode seeds from its own stream."""
     state = {k: v.detach().clone() for k, v in planner.state_dict().items()}
     threads = cfg.worker_threads if cfg.workers > 1 else 0
+    hold = cfg.ppo.noise_hold if uses_held_noise(cfg.ppo.exploration) else 0
     return [EnvFactory(to_dict(cfg.env), to_dict(cfg.channel), model_config, state,
-                       (cfg.train_seed_start, cfg.train_seed_end), cfg.seed, worker=w, round=round_, threads=threads)
+                       (cfg.train_seed_start, cfg.train_seed_end), cfg.seed, worker=w, round=round_, threads=threads,
+                       noise_hold=hold)
             for w in range(cfg.workers)]
 
 
@@ -298,7 +300,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     split = PlannerSplit(planner)
 
     # actor, critic, algorithm -------------------------------------------------------------------------
-    actor = build_actor(split, cfg.ppo.init_std, cfg.ppo.learn_std)
+    actor = build_actor(split, cfg.ppo.init_std, cfg.ppo.learn_std, cfg.ppo.exploration)
     critic = build_critic(split, cfg.ppo.critic_hidden, cfg.ppo.critic_layers)
     policy = build_policy(actor)
     ctx = AlgoContext(actor=actor, critic=critic, split=split, reference=reference, policy_params=policy_params,

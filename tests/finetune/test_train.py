@@ -160,3 +160,15 @@ def test_two_workers_collect_with_the_weights_pushed_after_an_update(tiny_checkp
         assert not torch.allclose(second["vehicle", "loc"][alive], stale[alive])
     finally:
         collector.shutdown()
+
+
+def test_held_exploration_trains_through_the_loop(tmp_path, tiny_checkpoint, tiny_bench):
+    """``ppo.exploration=held``: the workers' envs write the noise, the loss reads it, the head trains."""
+    cfg = _cfg(tiny_bench, total_frames=100, eval_benchmark="", workers=2,
+               ppo={"epochs": 1, "minibatch_size": 25, "critic_warmup": 0, "lr": 1e-3, "exploration": "held",
+                    "noise_hold": 5})
+    summary = finetune(cfg, out=tmp_path, algo="ppo", checkpoint=str(tiny_checkpoint))
+    assert summary["iterations"] == 1
+    before = planner_from_checkpoint(tiny_checkpoint)[0].state_dict()
+    after = planner_from_checkpoint(tmp_path / "last.pt")[0].state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if "decoder" in k or "head" in k)

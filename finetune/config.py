@@ -30,7 +30,9 @@ class PPOConfig:
     init_std: float = 0.1  # [m] initial std of every waypoint coordinate. The follower reads a plan's speed as
     # progress along the vehicle's heading, so zero-mean noise averages out (with the older segment-length
     # reading, noise of std s turned a stop plan into a creep of ~8.9 s m/s, which forced s = 0.02 m)
-    exploration: str = "iid"  # iid: fresh noise every policy step; held: noise redrawn every noise_hold steps
+    exploration: str = "held"  # held: noise redrawn every noise_hold steps; iid: fresh noise every policy step.
+    # Held-out full DS, same start and config otherwise: held 71.73 -> 81.21 (best of 125 iterations, 60 min), iid
+    # 71.73 -> 71.29 at iteration 60 (held there: 74.26); README, session 6
     noise_hold: int = 10  # [policy steps] (10 = 2 s) how long held noise lasts
     bootstrap_truncated: bool = False  # bootstrap V(next) at the 30 s time limit (False: the route's return ends)
     learn_std: bool = True

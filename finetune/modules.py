@@ -7,15 +7,15 @@
   sum over the 20 coordinates); ``tanh_loc=False``: waypoints reach ~20 m and must not be squashed.
   In deterministic mode the action is the mean, i.e. exactly the planner's waypoints (what
   ``PlannerPolicy`` and ``d2p-rl evaluate`` drive with).
-- Exploration (``ppo.exploration``, :data:`EXPLORATION`; default ``held``): ``iid`` draws fresh noise at every
-  policy step; ``held`` adds noise that the env draws once per ``ppo.noise_hold`` steps
+- Exploration (``ppo.exploration``, :data:`EXPLORATION`; default ``held``): ``iid`` draws fresh noise at every policy
+  step; ``held`` adds noise that the env draws once per ``ppo.noise_hold`` steps
   (:class:`~d2p_rl.finetune.env.HeldNoise`) and the actor reads from ``("vehicle", "noise")``
-  (:class:`HeldNoiseNormal`). The follower low-pass filters a plan: it reads a speed from waypoints 1-3 and
-  tracks it with a PID, so i.i.d. 0.2 s noise averages out before it changes where the car goes and the
-  return hardly depends on it (the policy gradient is mostly noise). Held noise is a sustained perturbation (a plan ~0.35 m/s faster or slower, aimed a little aside,
-  for 2 s) whose effect on the route shows in the return: temporally correlated exploration, as gSDE (Raffin
-  et al. 2022) holds its noise matrix for n steps. The log-prob is the per-step marginal N(loc, scale), as
-  in gSDE, so the PPO ratio, KL and the anchor are unchanged; the deterministic mode is the mean either way.
+  (:class:`HeldNoiseNormal`). The follower low-pass filters a plan: it reads a speed from waypoints 1-3 and tracks it
+  with a PID, so i.i.d. 0.2 s noise averages out before it changes where the car goes and the return hardly depends on
+  it (the policy gradient is mostly noise). Held noise is a sustained perturbation (a plan ~0.35 m/s faster or slower,
+  aimed a little aside, for 2 s) whose effect on the route shows in the return: temporally correlated exploration, as
+  gSDE (Raffin et al. 2022) holds its noise matrix for n steps. The log-prob is the per-step marginal N(loc, scale),
+  as in gSDE, so the PPO ratio, KL and the anchor are unchanged; the deterministic mode is the mean either way.
 - Critic (:class:`VehicleCritic`): a small MLP of its own over the frozen planner features, not the
   planner's weights, so value learning cannot disturb the policy and the critic's input is stationary
   while the routers and decoder change. Input per vehicle: the masked mean of the frozen context tokens,

@@ -24,7 +24,7 @@ from torchrl.envs import Compose, RewardSum, Transform, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from d2p_rl import spaces as S
-from d2p_rl.config import merge_config
+from d2p_rl.config import check_range, merge_config
 from d2p_rl.finetune.features import GROUP, PlannerFeatures, PlannerSplit, freeze_for_finetuning
 from d2p_rl.finetune.modules import NOISE_KEY
 from d2p_rl.model import build_planner
@@ -57,11 +57,10 @@ class HeldNoise(Transform):
 
     def __init__(self, hold: int, seed: int) -> None:
         super().__init__(in_keys=[], out_keys=[NOISE_KEY])
-        if hold < 1:
-            raise ValueError(f"noise_hold={hold}: must be >= 1 policy step")
+        check_range("noise_hold", hold, 1)
         self.hold = hold
         self.generator = torch.Generator().manual_seed(seed)
-        self._noise: torch.Tensor | None = None
+        self._noise = torch.zeros(0)  # drawn at every reset (torchrl resets before the first step)
         self._age = 0
 
     def _draw(self, n: int) -> torch.Tensor:
@@ -77,7 +76,7 @@ class HeldNoise(Transform):
     def _step(self, tensordict, next_tensordict):
         self._age += 1
         n = next_tensordict.get((GROUP, "mask")).shape[-1]
-        noise = self._draw(n) if self._noise is None or self._age >= self.hold else self._noise
+        noise = self._draw(n) if self._age >= self.hold else self._noise
         next_tensordict.set(NOISE_KEY, noise.clone())
         return next_tensordict
 

@@ -37,6 +37,7 @@ from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
 from d2p_rl import spaces as S
+from d2p_rl.config import check_choice
 from d2p_rl.finetune.features import CONTEXT_KEY, GROUP, MASK_KEY, RSU_GROUP, PlannerSplit, moe_key
 
 LOC_KEY = (GROUP, "loc")
@@ -112,8 +113,7 @@ def uses_held_noise(exploration: str) -> bool:
 def build_actor(split: PlannerSplit, init_std: float, learn_std: bool = True, exploration: str = "iid"
                 ) -> ProbabilisticActor:
     """The vehicle group's stochastic policy over the planner (see the module docstring)."""
-    if exploration not in EXPLORATION:
-        raise ValueError(f"exploration={exploration!r}; allowed: {', '.join(EXPLORATION)}")
+    check_choice("exploration", exploration, sorted(EXPLORATION))
     dist_class, extra = EXPLORATION[exploration]
     net = GaussianWaypoints(split, init_std, learn_std)
     module = TensorDictModule(net, in_keys=feature_keys(split), out_keys=[LOC_KEY, SCALE_KEY])

@@ -19,9 +19,16 @@ from d2p_rl.model.layers import conv_stage
 
 
 def raster_to_float(x: torch.Tensor) -> torch.Tensor:
-    """uint8 raster in [0, 255] -> float in [0, 1] (the contract of ``d2p_rl.spaces``): ``x.float() / 255``,
-    divided in place on the fresh float copy (one pass less over the largest tensors of the planner)."""
-    return x.to(torch.float32).div_(255.0)
+    """uint8 raster in [0, 255] -> float in [0, 1] (the contract of ``d2p_rl.spaces``): ``x / 255`` in the
+    autocast dtype when autocast is on (bf16 in training), else fp32.
+
+    Under bf16 autocast the encoder's conv would cast an fp32 raster to bf16 anyway; converting once here
+    gives the same values (0..255 are exact in bf16 and both paths round x / 255 once) and saves an fp32
+    copy and a cast of the planner's largest tensors. The occupancy maps are then pooled in bf16 too.
+    """
+    device = x.device.type
+    dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else torch.float32
+    return x.to(dtype).div_(255.0)
 
 
 class BEVEncoder(nn.Module):

@@ -136,3 +136,20 @@ def test_param_groups_partition_and_router_is_the_gates():
         assert len(groups["decoder"]) > 0
     assert len(_tiny("no_moe").param_groups()["router"]) == 0
     assert len(_tiny("default").param_groups()["router"]) == 2  # one gate per tokenizer
+
+
+def test_raster_to_float_converts_once_to_the_autocast_dtype():
+    """Under bf16 autocast the raster goes straight to bf16 with the very values the fp32 path would give the
+    encoder's conv after autocast's cast; outside autocast it is the fp32 x / 255 of the spaces contract."""
+    from d2p_rl.model.encoder import raster_to_float
+
+    x = torch.randint(0, 256, (2, 5, 7, 64, 64), dtype=torch.uint8)
+    x[0, 0, 0, 0, :2] = torch.tensor([0, 255], dtype=torch.uint8)
+    ref = x.to(torch.float32) / 255.0
+    out = raster_to_float(x)
+    assert out.dtype == torch.float32 and torch.equal(out, ref)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = raster_to_float(x)
+    assert half.dtype == torch.bfloat16
+    assert torch.equal(half, ref.to(torch.bfloat16))
+    assert half.min() == 0 and half.max() == 1

@@ -263,6 +263,8 @@ class V2XParallelEnv(ParallelEnv):
             follower = WaypointFollower(self.follower_config, world.sim_dt)
             self.vehicles[name] = _Vehicle(name, ego, route, self.rasterizer.prepare_route(route.polyline),
                                            score, follower, deque(maxlen=S.T_HIST))
+        for car in spec.parked:
+            world.add_parked(car.position, car.heading)
         self._pending_cars = sorted(spec.cars, key=lambda c: c.time)
         self._pending_vrus = sorted(spec.vrus, key=lambda v: v.time) if cfg.vrus else []
         n_init = int(round(spec.initial_traffic * cfg.traffic_scale))

@@ -208,25 +208,33 @@ class ExpertPolicy:
         return stops
 
 
-_OBJECT_LAYERS = [S.EGO_CHANNELS.index("vehicles"), S.EGO_CHANNELS.index("vrus")]
+_VEHICLE_LAYER = S.EGO_CHANNELS.index("vehicles")
+_VRU_LAYER = S.EGO_CHANNELS.index("vrus")
 _EGO_CELLS = S.EGO_GRID.cell_centres()  # (H, W, 2) frame coordinates of the ego raster's pixel centres
 
 
 def seen_objects(env, agent: str) -> list:
     """The road users drawn in ``agent``'s current ego raster (line of sight and view window applied).
 
-    An object counts as seen when a set pixel of the raster's ``vehicles`` or ``vrus`` layer lies on its
-    footprint (within one pixel): a car half hidden by a building corner is seen by its visible half. Two
-    touching objects may lend each other pixels; in the scenes of this env that is rare.
+    An object counts as seen when a set pixel of its own layer (``vrus`` for cyclists and pedestrians,
+    ``vehicles`` otherwise) lies on its footprint (within one pixel): a car half hidden by a building
+    corner is seen by its visible half. Reading each kind from its own layer keeps a pedestrian standing
+    next to a parked car from being "seen" through the car's pixels; two touching objects of one kind may
+    still lend each other pixels, which in the scenes of this env is rare.
     """
     me = env.vehicles[agent]
     frame = me.history[-1]  # (C, H, W) current frame
-    occupied = (frame[_OBJECT_LAYERS] > 0).any(axis=0)  # (H, W)
-    if not occupied.any():
-        return []
-    points = frame_to_world(_EGO_CELLS[occupied], env._pose(me.ego))  # (n, 2) world centres of set pixels
-    return [o for o in env.world.road.vehicles
-            if o is not me.ego and box_distance(points, o).min() <= S.EGO_GRID.res]
+    pose = env._pose(me.ego)
+    points = {}
+    for layer in (_VEHICLE_LAYER, _VRU_LAYER):
+        occupied = frame[layer] > 0  # (H, W)
+        points[layer] = frame_to_world(_EGO_CELLS[occupied], pose) if occupied.any() else None  # (n, 2)
+    seen = []
+    for o in env.world.road.vehicles:
+        p = points[_VRU_LAYER if isinstance(o, VulnerableRoadUser) else _VEHICLE_LAYER]
+        if o is not me.ego and p is not None and box_distance(p, o).min() <= S.EGO_GRID.res:
+            seen.append(o)
+    return seen
 
 
 class EgoViewExpert(ExpertPolicy):

@@ -2,8 +2,8 @@
 
 A scenario places the connected vehicles on their routes, schedules the challenger that makes the
 scene hard (a crossing car hidden by a corner building, oncoming traffic for an unprotected left turn,
-a cyclist or pedestrian stepping out from behind a building) timed so that it meets ``vehicle_0`` at its
-conflict point, and sets the background traffic. Geometry is written for approach 0 (coming from +y,
+a cyclist or pedestrian stepping out from behind a building or a parked car) timed so that it meets a
+connected vehicle at its conflict point, and sets the background traffic. Geometry is written for approach 0 (coming from +y,
 driving towards -y on x = +2 m in highway-env's world) and rotated to the chosen approach.
 
 ``SCENARIOS`` maps a name to its function ``(rng, n_vehicles) -> ScenarioSpec``.
@@ -49,11 +49,18 @@ class VruSpec:
 
 
 @dataclass
+class ParkedSpec:
+    position: np.ndarray  # (2,) world centre [m]
+    heading: float  # [rad]
+
+
+@dataclass
 class ScenarioSpec:
     name: str
     egos: list[EgoSpec]
     cars: list[CarSpec] = field(default_factory=list)
     vrus: list[VruSpec] = field(default_factory=list)
+    parked: list[ParkedSpec] = field(default_factory=list)  # placed at reset, never move
     initial_traffic: int = 4  # background cars placed at reset
     spawn_rate: float = 0.3  # [1/s] background cars entering per second (before traffic_scale)
 
@@ -189,10 +196,49 @@ def dense_traffic(rng: np.random.Generator, n_vehicles: int) -> ScenarioSpec:
                         initial_traffic=9, spawn_rate=0.8)
 
 
+PARKED_LENGTH = 5.0  # [m] highway-env's car
+PARKED_OFFSET = LANE_WIDTH + 1.3  # [m] parked car centre from the road axis: on the kerb, off the lane (so IDM
+# traffic does not queue behind it: highway-env's lane search reaches 1 m past the lane edge)
+GHOST_START = 6.8  # [m] from the road axis: where the pedestrian waits, between the parked car (outer side
+# 6.3 m) and the building (7.5 m), its centre in a 1 m RSU pixel outside the building
+
+
+def ghost_pedestrian(rng: np.random.Generator, n_vehicles: int) -> ScenarioSpec:
+    """A car is parked at the kerb on every connected vehicle's approach, 14-24 m before the intersection;
+    with probability 0.6 per vehicle a pedestrian steps out from just in front of it and crosses the lane
+    about when the vehicle arrives (the "ghost probe" of V2X safety studies).
+
+    The parked car hides the pedestrian from a vehicle behind it until the pedestrian reaches the lane,
+    inside a driver's stopping distance at cruise speed; the RSU, mounted high, sees over the car the
+    whole time. Whether anybody steps out cannot be told from the vehicle's own view, so a planner without
+    the roadside stream can only slow down at every parked car or risk the collision.
+    """
+    approach = int(rng.integers(4))
+    ego = _ego0(rng, approach, str(rng.choice(MANEUVERS)))
+    egos = [ego, *_other_egos(rng, n_vehicles, approach)]
+    parked, vrus = [], []
+    for e in egos:
+        y_car = float(rng.uniform(14.0, 24.0)) + PARKED_LENGTH / 2  # front bumper 14-24 m from the centre
+        y_cross = y_car - PARKED_LENGTH / 2 - 0.6
+        centre = rotate_path(np.array([[PARKED_OFFSET, y_car]]), e.approach)[0]
+        parked.append(ParkedSpec(centre, float(np.radians(90 * e.approach) - np.pi / 2)))
+        steps_out = bool(rng.random() < 0.6)
+        speed = float(rng.uniform(1.6, 2.6))  # [m/s] a brisk walk to a jog
+        offset = float(rng.uniform(-0.3, 0.9))  # [s] > 0: the vehicle would reach the crossing first
+        if not steps_out:
+            continue
+        path = rotate_path(np.array([[GHOST_START, y_cross], [-GHOST_START, y_cross]]), e.approach)
+        conflict_s = GHOST_START - LANE_WIDTH / 2
+        t_meet = _time_to(e.longitudinal, -y_cross, NOMINAL_SPEED) + offset
+        vrus.append(_vru_meeting("pedestrian", path, conflict_s, t_meet, speed))
+    return ScenarioSpec("ghost_pedestrian", egos, [], vrus, parked, initial_traffic=3, spawn_rate=0.2)
+
+
 SCENARIOS: dict[str, Scenario] = {
     "occluded_crossing": occluded_crossing,
     "unprotected_left": unprotected_left,
     "vru_emerging": vru_emerging,
     "right_turn_vru": right_turn_vru,
     "dense_traffic": dense_traffic,
+    "ghost_pedestrian": ghost_pedestrian,  # appended last: datasets store scenarios by index
 }

@@ -49,6 +49,15 @@ class BackgroundVehicle(IDMVehicle):
     COMFORT_ACC_MAX = 6.0  # [m/s2]
     COMFORT_ACC_MIN = -3.0  # [m/s2]
 
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        """IDM, except that a cyclist or pedestrian beside the car (behind its front bumper) is no leader:
+        stock IDM brakes for it at a negative gap and parks the car on the crossing, where the VRU then
+        waits for the car for ever."""
+        if (ego_vehicle is self and isinstance(front_vehicle, VulnerableRoadUser)
+                and self.lane_distance_to(front_vehicle) < self.LENGTH / 2):
+            front_vehicle = None
+        return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+
     def step(self, dt: float) -> None:
         """highway-env's IDM brakes through zero and reverses into followers when a leader stops close
         ahead; a car brakes to a standstill instead."""
@@ -140,6 +149,24 @@ class Cyclist(VulnerableRoadUser):
 
 
 VRU_CLASSES: dict[str, type[VulnerableRoadUser]] = {"pedestrian": Pedestrian, "cyclist": Cyclist}
+
+
+class ParkedVehicle(Vehicle):
+    """A car parked at the kerb: it never moves, blocks the line of sight of vehicle-mounted sensors like
+    any car (the RSU, mounted high, sees over it) and can be hit. It stands off the lanes, so IDM traffic
+    does not follow it and the expert does not treat it as a leader."""
+
+    def act(self, action: dict | str | None = None) -> None:
+        """Parked: no actions."""
+
+    def step(self, dt: float) -> None:
+        self.speed = 0.0
+        self.impact = None
+        self.on_state_update()
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
+        """It stays where it is (closed form, for the regulation's conflict checks)."""
+        return [self.position.copy() for _ in times], [self.heading for _ in times]
 
 
 @dataclass
@@ -269,6 +296,11 @@ class V2XWorld(IntersectionEnv):
         self.road.vehicles.append(vru)
         self.vrus.append(vru)
         return vru
+
+    def add_parked(self, position: np.ndarray, heading: float) -> ParkedVehicle:
+        car = ParkedVehicle(self.road, np.asarray(position, dtype=np.float64), heading=float(heading), speed=0.0)
+        self.road.vehicles.append(car)
+        return car
 
     def release(self, ego: EgoVehicle) -> None:
         """A connected vehicle whose route ended leaves the scene; a wreck stays until it is cleared."""

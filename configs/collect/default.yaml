@@ -5,7 +5,7 @@
 # --resume to extend a dataset.
 episodes: 160
 seed: 0
-scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, dense_traffic]
+scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, dense_traffic, ghost_pedestrian]
 env:
   n_vehicles: 3
   duration: 25.0

@@ -1,7 +1,7 @@
 # `make demo`: a small expert dataset (about 1-2 minutes): every scenario, 3 connected vehicles.
 episodes: 20
 seed: 0
-scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, dense_traffic]
+scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, dense_traffic, ghost_pedestrian]
 env:
   n_vehicles: 3
   duration: 20.0

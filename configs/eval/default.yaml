@@ -1,4 +1,5 @@
-# Fast development benchmark: 4 seeds x 5 scenarios = 20 episodes (held out: seeds >= 10000).
+# Fast development benchmark: 4 seeds x 6 scenarios = 24 episodes, 72 routes with 3 vehicles (held out: seeds
+# >= 10000). Until session 7 it had 5 scenarios (60 routes): ghost_pedestrian is appended last.
 routes:
 - {scenario: occluded_crossing, seed: 10000}
 - {scenario: occluded_crossing, seed: 10001}
@@ -20,3 +21,7 @@ routes:
 - {scenario: dense_traffic, seed: 10001}
 - {scenario: dense_traffic, seed: 10002}
 - {scenario: dense_traffic, seed: 10003}
+- {scenario: ghost_pedestrian, seed: 10000}
+- {scenario: ghost_pedestrian, seed: 10001}
+- {scenario: ghost_pedestrian, seed: 10002}
+- {scenario: ghost_pedestrian, seed: 10003}

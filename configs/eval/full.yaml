@@ -1,4 +1,5 @@
-# Full benchmark: 20 seeds x 5 scenarios = 100 episodes.
+# Full benchmark: 20 seeds x 6 scenarios = 120 episodes (360 routes with 3 vehicles). Until session 7 it had 5
+# scenarios (300 routes): ghost_pedestrian is appended last.
 routes:
 - {scenario: occluded_crossing, seed: 20000}
 - {scenario: occluded_crossing, seed: 20001}
@@ -100,3 +101,23 @@ routes:
 - {scenario: dense_traffic, seed: 20017}
 - {scenario: dense_traffic, seed: 20018}
 - {scenario: dense_traffic, seed: 20019}
+- {scenario: ghost_pedestrian, seed: 20000}
+- {scenario: ghost_pedestrian, seed: 20001}
+- {scenario: ghost_pedestrian, seed: 20002}
+- {scenario: ghost_pedestrian, seed: 20003}
+- {scenario: ghost_pedestrian, seed: 20004}
+- {scenario: ghost_pedestrian, seed: 20005}
+- {scenario: ghost_pedestrian, seed: 20006}
+- {scenario: ghost_pedestrian, seed: 20007}
+- {scenario: ghost_pedestrian, seed: 20008}
+- {scenario: ghost_pedestrian, seed: 20009}
+- {scenario: ghost_pedestrian, seed: 20010}
+- {scenario: ghost_pedestrian, seed: 20011}
+- {scenario: ghost_pedestrian, seed: 20012}
+- {scenario: ghost_pedestrian, seed: 20013}
+- {scenario: ghost_pedestrian, seed: 20014}
+- {scenario: ghost_pedestrian, seed: 20015}
+- {scenario: ghost_pedestrian, seed: 20016}
+- {scenario: ghost_pedestrian, seed: 20017}
+- {scenario: ghost_pedestrian, seed: 20018}
+- {scenario: ghost_pedestrian, seed: 20019}

@@ -1,6 +1,7 @@
-# The occlusion scenarios (a challenger hidden by a corner building): where the RSU's view must matter.
-# 16 held-out seeds (>= 10000) x 3 scenarios = 48 episodes (144 routes with 3 vehicles); used to compare D2P
-# with the `single` baseline. (Session 2 used the first 8 seeds: 72 routes, about 4 DS of standard error.)
+# The occlusion scenarios (a challenger hidden by a corner building or a parked car): where the RSU's view must
+# matter. 16 held-out seeds (>= 10000) x 4 scenarios = 64 episodes (192 routes with 3 vehicles); used to compare
+# D2P with the `single` baseline. Until session 7 it had the first 3 scenarios (144 routes); on those, the
+# expert restricted to its own view (`--policy expert_ego`) lost only 0.36 DS, on ghost_pedestrian 20 DS.
 routes:
 - {scenario: occluded_crossing, seed: 10000}
 - {scenario: occluded_crossing, seed: 10001}
@@ -50,3 +51,19 @@ routes:
 - {scenario: right_turn_vru, seed: 10013}
 - {scenario: right_turn_vru, seed: 10014}
 - {scenario: right_turn_vru, seed: 10015}
+- {scenario: ghost_pedestrian, seed: 10000}
+- {scenario: ghost_pedestrian, seed: 10001}
+- {scenario: ghost_pedestrian, seed: 10002}
+- {scenario: ghost_pedestrian, seed: 10003}
+- {scenario: ghost_pedestrian, seed: 10004}
+- {scenario: ghost_pedestrian, seed: 10005}
+- {scenario: ghost_pedestrian, seed: 10006}
+- {scenario: ghost_pedestrian, seed: 10007}
+- {scenario: ghost_pedestrian, seed: 10008}
+- {scenario: ghost_pedestrian, seed: 10009}
+- {scenario: ghost_pedestrian, seed: 10010}
+- {scenario: ghost_pedestrian, seed: 10011}
+- {scenario: ghost_pedestrian, seed: 10012}
+- {scenario: ghost_pedestrian, seed: 10013}
+- {scenario: ghost_pedestrian, seed: 10014}
+- {scenario: ghost_pedestrian, seed: 10015}

@@ -38,8 +38,8 @@ def test_spaces_match_contract():
 
 
 def test_scenarios_registry_and_target():
-    assert set(SCENARIOS) == {"occluded_crossing", "unprotected_left", "vru_emerging", "right_turn_vru",
-                              "dense_traffic"}
+    assert list(SCENARIOS) == ["occluded_crossing", "unprotected_left", "vru_emerging", "right_turn_vru",
+                               "dense_traffic", "ghost_pedestrian"]  # datasets store the index: append only
     for name in SCENARIOS:
         env = parallel_env(n_vehicles=1, scenario=name)
         obs, _ = env.reset(seed=0)

@@ -3,8 +3,8 @@
 A scenario places the connected vehicles on their routes, schedules the challenger that makes the
 scene hard (a crossing car hidden by a corner building, oncoming traffic for an unprotected left turn,
 a cyclist or pedestrian stepping out from behind a building or a parked car) timed so that it meets a
-connected vehicle at its conflict point, and sets the background traffic. Geometry is written for approach 0 (coming from +y,
-driving towards -y on x = +2 m in highway-env's world) and rotated to the chosen approach.
+connected vehicle at its conflict point, and sets the background traffic. Geometry is written for approach 0
+(coming from +y, driving towards -y on x = +2 m in highway-env's world) and rotated to the chosen approach.
 
 ``SCENARIOS`` maps a name to its function ``(rng, n_vehicles) -> ScenarioSpec``.
 """

@@ -203,6 +203,12 @@ GHOST_START = 6.8  # [m] from the road axis: where the pedestrian waits, between
 # 6.3 m) and the building (7.5 m), its centre in a 1 m RSU pixel outside the building
 
 
+def ghost_crossing(y_car: float) -> float:
+    """[m] the pedestrian's crossing line for a parked car centred ``y_car`` m before the centre: 0.6 m in
+    front of its front bumper (approach-0 geometry)."""
+    return y_car - PARKED_LENGTH / 2 - 0.6
+
+
 def ghost_pedestrian(rng: np.random.Generator, n_vehicles: int) -> ScenarioSpec:
     """A car is parked at the kerb on every connected vehicle's approach, 14-24 m before the intersection;
     with probability 0.6 per vehicle a pedestrian steps out from just in front of it and crosses the lane
@@ -219,10 +225,11 @@ def ghost_pedestrian(rng: np.random.Generator, n_vehicles: int) -> ScenarioSpec:
     parked, vrus = [], []
     for e in egos:
         y_car = float(rng.uniform(14.0, 24.0)) + PARKED_LENGTH / 2  # front bumper 14-24 m from the centre
-        y_cross = y_car - PARKED_LENGTH / 2 - 0.6
+        y_cross = ghost_crossing(y_car)
         centre = rotate_path(np.array([[PARKED_OFFSET, y_car]]), e.approach)[0]
         parked.append(ParkedSpec(centre, float(np.radians(90 * e.approach) - np.pi / 2)))
-        steps_out = bool(rng.random() < 0.6)
+        steps_out = bool(rng.random() < 0.6)  # speed and timing are drawn either way: one fixed draw count per
+        # vehicle, so whether one pedestrian steps out does not reshuffle the others
         speed = float(rng.uniform(1.6, 2.6))  # [m/s] a brisk walk to a jog
         offset = float(rng.uniform(-0.3, 0.9))  # [s] > 0: the vehicle would reach the crossing first
         if not steps_out:

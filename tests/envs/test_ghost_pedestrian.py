@@ -8,7 +8,7 @@ from d2p_rl import spaces as S
 from d2p_rl.envs import SCENARIOS, parallel_env
 from d2p_rl.envs.expert import seen_objects
 from d2p_rl.envs.policies import POLICIES
-from d2p_rl.envs.scenarios import GHOST_START, PARKED_LENGTH, PARKED_OFFSET, rotation
+from d2p_rl.envs.scenarios import GHOST_START, PARKED_LENGTH, PARKED_OFFSET, ghost_crossing, rotation
 from d2p_rl.envs.world import LANE_WIDTH, BackgroundVehicle, ParkedVehicle, Pedestrian
 
 
@@ -32,27 +32,25 @@ def test_every_vehicle_gets_a_parked_car_on_its_kerb_and_pedestrians_start_in_it
             assert abs(start[0] - GHOST_START) < 1e-9  # between the parked car and the building
 
 
-def _ghost(ego_behind: float):
+def _ghost(clear_scene, ego_behind: float):
     """vehicle_0 on approach 0, ``ego_behind`` m behind a car parked at the kerb, a pedestrian waiting just in
     front of the car at its starting point; no other traffic."""
     env = parallel_env(n_vehicles=1, scenario="occluded_crossing", traffic_scale=0.0)
     env.reset(seed=2)  # this seed puts vehicle_0 on approach 0
     world, ego = env.world, env.vehicles["vehicle_0"].ego
-    for v in [v for v in world.road.vehicles if v is not ego]:
-        world.remove(v)
-    env._pending_cars, env._pending_vrus = [], []
+    clear_scene(env)
     y_car = 20.0
     car = world.add_parked(np.array([PARKED_OFFSET, y_car]), -np.pi / 2)
     ego.position, ego.heading = np.array([2.0, y_car + ego_behind]), -np.pi / 2
-    y_cross = y_car - PARKED_LENGTH / 2 - 0.6
+    y_cross = ghost_crossing(y_car)
     ped = world.add_vru("pedestrian", np.array([[GHOST_START, y_cross], [-GHOST_START, y_cross]]), speed=0.0)
     env._perceive(np.ones((S.RSU_MASK_GRID,) * 2), first=False)
     return env, car, ped
 
 
-def test_parked_car_hides_the_pedestrian_from_the_ego_but_not_from_the_rsu():
+def test_parked_car_hides_the_pedestrian_from_the_ego_but_not_from_the_rsu(clear_scene):
     for behind in (8.0, 15.0, 25.0):
-        env, car, ped = _ghost(behind)
+        env, car, ped = _ghost(clear_scene, behind)
         ego_frame, rsu_frame = env.vehicles["vehicle_0"].history[-1], env.rsu_history[-1]
         assert not ego_frame[S.EGO_CHANNELS.index("vrus")].any(), behind
         assert ego_frame[S.EGO_CHANNELS.index("vehicles")].any(), behind  # the parked car itself is seen
@@ -61,8 +59,8 @@ def test_parked_car_hides_the_pedestrian_from_the_ego_but_not_from_the_rsu():
         assert car in seen and ped not in seen, behind  # not "seen" through the car's neighbouring pixels
 
 
-def test_the_pedestrian_is_revealed_once_it_steps_into_the_lane():
-    env, car, ped = _ghost(12.0)
+def test_the_pedestrian_is_revealed_once_it_steps_into_the_lane(clear_scene):
+    env, car, ped = _ghost(clear_scene, 12.0)
     ped.s = GHOST_START - LANE_WIDTH + 0.5  # 0.5 m into the lane
     ped.step(0.0)
     env._perceive(np.ones((S.RSU_MASK_GRID,) * 2), first=False)

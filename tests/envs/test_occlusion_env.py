@@ -9,13 +9,11 @@ from d2p_rl.envs.core import RSU_POSE
 from d2p_rl.geometry import world_to_frame
 
 
-def _scene(buildings: bool):
+def _scene(clear_scene, buildings: bool):
     env = parallel_env(n_vehicles=1, scenario="occluded_crossing", buildings=buildings, traffic_scale=0.0)
     env.reset(seed=0)
     world = env.world
-    for v in [v for v in world.road.vehicles if v is not env.vehicles["vehicle_0"].ego]:
-        world.remove(v)
-    env._pending_cars, env._pending_vrus = [], []
+    clear_scene(env)
     ego = env.vehicles["vehicle_0"].ego
     ego.position = np.array([2.0, 40.0])  # approach 0, 40 m south of the centre, driving screen-up
     ego.heading = -np.pi / 2
@@ -27,14 +25,14 @@ def _scene(buildings: bool):
     return ego_frame, rsu_frame
 
 
-def test_cyclist_behind_building_hidden_from_ego_seen_by_rsu():
-    ego_frame, rsu_frame = _scene(buildings=True)
+def test_cyclist_behind_building_hidden_from_ego_seen_by_rsu(clear_scene):
+    ego_frame, rsu_frame = _scene(clear_scene, buildings=True)
     assert not ego_frame[S.EGO_CHANNELS.index("vrus")].any()
     assert rsu_frame[S.RSU_CHANNELS.index("vrus")].any()
 
 
-def test_cyclist_visible_to_ego_without_buildings():
-    ego_frame, _ = _scene(buildings=False)
+def test_cyclist_visible_to_ego_without_buildings(clear_scene):
+    ego_frame, _ = _scene(clear_scene, buildings=False)
     assert ego_frame[S.EGO_CHANNELS.index("vrus")].any()
 
 

@@ -211,37 +211,33 @@ class ExpertDataset(Dataset):
         scen = torch.tensor([m["scenario_index"] for m in self.episode_meta], dtype=torch.int64)
         self.scenario = scen[self._pos] if len(scen) else torch.zeros(0, dtype=torch.int64)
         self._tds: dict[int, dict[str, torch.Tensor]] = {}
-        self._mem: dict[str, torch.Tensor] | None = None  # every frame in RAM (load_into_memory)
-        self._ep_start = torch.zeros(0, dtype=torch.int64)
+        self._mem: dict[str, torch.Tensor] | None = None  # every frame in RAM (load_frames), maybe shared
+        self._ep_start = torch.zeros(0, dtype=torch.int64)  # row of each episode's first frame in _mem
+        self._zero_row = 0  # the all-zero row of _mem["rsu_bev"] (RSU history before step 0)
 
     def load_into_memory(self) -> ExpertDataset:
         """Copy every episode's frames into one in-RAM tensor per key (about 61 kB per frame), so that
         :meth:`batch` gathers a whole batch with one index per key instead of ~15 tensor ops per sample."""
         if self._mem is None and self.episode_paths:
-            frames = [self._episode(k) for k in range(len(self.episode_paths))]
-            lengths = torch.tensor([len(f["step"]) for f in frames], dtype=torch.int64)
-            self._ep_start = torch.cumsum(lengths, 0) - lengths
-            self._mem = {key: torch.cat([f[key] for f in frames]) for key in frames[0]}
-            self._tds = {}
+            load_frames([self])
         return self
+
+    def _memory_rows(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Rows of the in-RAM frames for the samples ``idx``: the ego history (B, T) oldest first (clamped
+        to the episode's first frame), the RSU history (B, T) (the all-zero row before step 0) and the
+        current frame (B,)."""
+        start = self._ep_start[self._pos[idx]]  # (B,) first row of each sample's episode
+        hist, before = rebuild_rows(self._offset[idx].numpy(), self._step[idx].numpy())  # (B, T) in-episode rows
+        hist = start[:, None] + torch.from_numpy(hist)  # (B, T)
+        rsu_hist = torch.where(torch.from_numpy(before), self._zero_row, hist)  # (B, T)
+        return hist, rsu_hist, start + self._row[idx]
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
         """``collate([self[i] for i in indices])``, vectorised when the frames are in memory."""
         idx = torch.from_numpy(_wrap_indices(indices, len(self)))
         if self._mem is None:
             return collate([self[int(i)] for i in idx])
-        start = self._ep_start[self._pos[idx]]  # (B,) first row of each sample's episode
-        hist, before = rebuild_rows(self._offset[idx].numpy(), self._step[idx].numpy())  # (B, T) in-episode rows
-        hist = start[:, None] + torch.from_numpy(hist)  # (B, T) rows of the in-RAM frames, oldest first
-        rows = start + self._row[idx]  # (B,)
-        mem = self._mem
-        rsu = mem["rsu_bev"][hist]  # (B, T, Cr, H, W)
-        rsu[torch.from_numpy(before)] = 0
-        out = {"bev": mem["bev"][hist], "rsu_bev": rsu}
-        for key in FLOAT_KEYS:
-            out[key] = mem[key][rows].to(torch.float32)
-        for key in LABEL_KEYS:
-            out[key] = mem[key][rows]
+        out = gather_frames(self._mem, *self._memory_rows(idx))
         out["scenario"], out["episode"], out["vehicle"] = self.scenario[idx], self.episode[idx], self.vehicle[idx]
         out["route_id"], out["step"] = self.route_ids[idx], self._step[idx]
         return out
@@ -347,6 +343,49 @@ def split_by_route(dataset: ExpertDataset | ConcatExpertDataset, val_fraction: f
 ROUTE_BLOCK = 10**9  # route ids of the k-th dataset of a ConcatExpertDataset are offset by k * ROUTE_BLOCK
 
 
+def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
+    """Copy the frames of every episode of ``datasets`` into one in-RAM tensor per key, shared by all of
+    them, so that a batch drawn across datasets (expert data and DAgger rounds) is one ``index_select`` per
+    key: no per-dataset gather, concatenation and reordering. ``rsu_bev`` has one all-zero row more, the
+    RSU history before step 0. Allocated once at its final size (no second copy of the largest tensors)."""
+    episodes = [(d, k) for d in datasets for k in range(len(d.episode_paths))]
+    frames = [d._episode(k) for d, k in episodes]
+    lengths = [len(f["step"]) for f in frames]
+    total = sum(lengths)
+    mem = {key: torch.empty((total + (key == "rsu_bev"), *value.shape[1:]), dtype=value.dtype)
+           for key, value in frames[0].items()}
+    mem["rsu_bev"][total] = 0
+    starts, row = [], 0
+    for f, n in zip(frames, lengths):
+        for key, value in f.items():
+            mem[key][row:row + n] = value
+        starts.append(row)
+        row += n
+    first = 0
+    for d in datasets:
+        n_ep = len(d.episode_paths)
+        d._mem, d._zero_row = mem, total
+        d._ep_start = torch.tensor(starts[first:first + n_ep], dtype=torch.int64)
+        d._tds = {}
+        first += n_ep
+    return mem
+
+
+def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: torch.Tensor,
+                  rows: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The observation and label tensors of a batch from in-RAM frames (:func:`load_frames`): ``hist`` /
+    ``rsu_hist`` (B, T) rows of the ego / RSU histories, ``rows`` (B,) the current frames.
+    ``index_select`` on flat rows is about twice as fast as advanced indexing of the rasters here."""
+    B, T = hist.shape
+    out = {"bev": mem["bev"].index_select(0, hist.reshape(-1)).view(B, T, *mem["bev"].shape[1:]),  # (B, T, C, H, W)
+           "rsu_bev": mem["rsu_bev"].index_select(0, rsu_hist.reshape(-1)).view(B, T, *mem["rsu_bev"].shape[1:])}
+    for key in FLOAT_KEYS:
+        out[key] = mem[key].index_select(0, rows).to(torch.float32)
+    for key in LABEL_KEYS:
+        out[key] = mem[key].index_select(0, rows)
+    return out
+
+
 class ConcatExpertDataset(Dataset):
     """Several expert datasets as one (e.g. the expert's and DAgger rounds'), with the interface of
     :class:`ExpertDataset` that training uses: ``route_ids`` (offset per dataset so routes stay distinct),
@@ -372,19 +411,41 @@ class ConcatExpertDataset(Dataset):
         self.scenario = torch.cat([d.scenario for d in datasets])
         self.episode = torch.cat([d.episode for d in datasets])
         self.vehicle = torch.cat([d.vehicle for d in datasets])
+        self._step = torch.cat([d._step for d in datasets])
 
     def __len__(self) -> int:
         return int(self._starts[-1])
 
     def load_into_memory(self) -> ConcatExpertDataset:
-        for d in self.datasets:
-            d.load_into_memory()
+        """Every part's frames in one shared in-RAM store (:func:`load_frames`)."""
+        parts = [d for d in self.datasets if d.episode_paths]
+        if parts and not self._shared_memory():
+            load_frames(parts)
         return self
 
+    def _shared_memory(self) -> bool:
+        mems = [d._mem for d in self.datasets if d.episode_paths]
+        return bool(mems) and mems[0] is not None and all(m is mems[0] for m in mems)
+
     def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
-        """``collate([self[i] for i in indices])``: each part gathers its samples, then the original order."""
+        """``collate([self[i] for i in indices])``: one gather from the shared in-RAM frames
+        (:meth:`load_into_memory`), else each part gathers its samples, then the original order."""
         idx = _wrap_indices(indices, len(self))
         which = np.searchsorted(self._starts, idx, side="right") - 1
+        if self._shared_memory():
+            B, T = len(idx), S.T_HIST
+            hist, rsu_hist = torch.empty((B, T), dtype=torch.int64), torch.empty((B, T), dtype=torch.int64)
+            rows = torch.empty(B, dtype=torch.int64)
+            for k in np.unique(which):
+                sel = torch.from_numpy(np.nonzero(which == k)[0])
+                local = torch.from_numpy(idx[sel.numpy()] - self._starts[k])
+                hist[sel], rsu_hist[sel], rows[sel] = self.datasets[int(k)]._memory_rows(local)
+            mem = next(d._mem for d in self.datasets if d.episode_paths)
+            out = gather_frames(mem, hist, rsu_hist, rows)
+            t = torch.from_numpy(idx)
+            out["scenario"], out["episode"], out["vehicle"] = self.scenario[t], self.episode[t], self.vehicle[t]
+            out["route_id"], out["step"] = self.route_ids[t], self._step[t]
+            return out
         order, parts = [], []
         for k in np.unique(which):
             sel = np.nonzero(which == k)[0]

@@ -141,6 +141,12 @@ def test_batch_equals_collated_items(dataset_root, in_memory):
     ref, got = collate([cat[int(i)] for i in cidx]), cat.batch(cidx)
     for k in ref:
         assert torch.equal(got[k], ref[k]), k
+    shared = ConcatExpertDataset([ExpertDataset(dataset_root, exclude_status=(), min_future=0),
+                                  ExpertDataset(dataset_root, exclude_status=(), min_future=5)]).load_into_memory()
+    assert shared._shared_memory()  # one store: a batch across both parts is one gather per key
+    got = shared.batch(cidx)
+    for k in ref:
+        assert got[k].dtype == ref[k].dtype and torch.equal(got[k], ref[k]), k
     with pytest.raises(IndexError):
         ds.batch([len(ds)])
 

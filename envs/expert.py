@@ -11,7 +11,9 @@ rule-based autopilot of carla_garage:
    conflict zone. If they overlap within ``time_gap`` it yields: a virtual stopped leader
    ``stop_margin`` before the conflict point. Once it can no longer stop before a car's zone it
    commits. Between connected vehicles the one with the lower lane priority (then the higher index)
-   yields, so two experts never wait for each other.
+   yields, so two experts never wait for each other; but one that can no longer stop before the zone
+   (it did not yield: a learned planner at its wheel) is yielded to like any other car, so that DAgger
+   labels teach the right of way's holder to avoid a crash rather than to insist on its priority.
 
 It outputs the same 10 waypoints (0.2 s apart, ego frame) as any planner and drives through the env's
 PID follower, so its score is what a planner can reach.
@@ -180,8 +182,9 @@ class ExpertPolicy:
             if o.crashed or o.speed < cfg.moving_speed or self._behind(ego, o):
                 continue
             name = ego_names.get(id(o))
-            if name is not None and (name not in env.agents or self._priority(env, name) < my_priority):
-                continue  # a connected vehicle with lower priority yields to us
+            if name is not None and name not in env.agents:
+                continue
+            yields_to_us = name is not None and self._priority(env, name) < my_priority
             radius = cfg.radius_vru if isinstance(o, VulnerableRoadUser) else cfg.radius_vehicle
             forecast = self._forecast(env, o, times, ego_names.get(id(o)))  # (H, 2)
             dist = np.linalg.norm(pts[:, None, :] - forecast[None, :, :], axis=-1)  # (K, H)
@@ -198,6 +201,8 @@ class ExpertPolicy:
                 continue  # already on our path, moving along it: a leader to follow, not a stream to yield to
             s_in, s_out = float(sig[rows[0]]), float(sig[rows[-1]])
             t_in, t_out = float(times[cols[0]]), float(times[cols[-1]])
+            if yields_to_us and o.speed * t_in > o.speed**2 / (2 * cfg.max_decel):
+                continue  # a connected vehicle with lower priority that can still stop yields to us
             front = s_in - me.score.position_s - ego.LENGTH / 2
             if front < v * v / (2 * cfg.max_decel) and not isinstance(o, (VulnerableRoadUser, EgoVehicle)):
                 continue  # too late to stop before the zone: commit and clear it

@@ -35,7 +35,8 @@ from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
 
-COUNT_KEYS = ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive", "offroad")
+COUNT_KEYS = ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive",
+              "collisions_connected", "offroad")
 STATUS_NAMES = {v: k for k, v in STATUS.items()}
 
 
@@ -126,6 +127,7 @@ def run_route(job: dict) -> list[dict]:
                          **{f"collisions_{k}": sc.count(f"collision_{k}") for k in ("vehicle", "vru", "static")},
                          "offroad": sc.count("offroad"),
                          "collisions_passive": sc.passive_collisions,
+                         "collisions_connected": sc.connected_collisions,
                          "comm_rate": float(np.mean(comm)) if comm else 0.0, "error": ""})
         return rows
     except Exception as err:  # a failing route is reported, the benchmark goes on
@@ -167,14 +169,15 @@ def summarise(rows: list[dict]) -> dict:
 
 def print_table(summary: dict) -> None:
     head = (f"{'scenario':<20}{'routes':>7}{'DS':>8}{'RC':>8}{'IS':>7}{'compl.':>8}{'coll.':>7}{'passive':>8}"
-            f"{'inf/km':>8}")
+            f"{'conn.':>7}{'inf/km':>8}")
     print(head)
     print("-" * len(head))
 
     def row(name: str, b: dict) -> None:
         coll = b["collisions_vehicle"] + b["collisions_vru"] + b["collisions_static"]
         print(f"{name:<20}{b['n_routes']:>7}{b['ds']:>8.2f}{b['rc']:>8.2f}{b['is']:>7.3f}"
-              f"{b['completion_rate']:>8.2f}{coll:>7}{b['collisions_passive']:>8}{b['infractions_per_km']:>8.2f}")
+              f"{b['completion_rate']:>8.2f}{coll:>7}{b['collisions_passive']:>8}{b['collisions_connected']:>7}"
+              f"{b['infractions_per_km']:>8.2f}")
 
     for name, b in summary["per_scenario"].items():
         row(name, b)

@@ -35,6 +35,7 @@ from d2p_rl.envs.world import (
     Route,
     V2XWorld,
     VulnerableRoadUser,
+    box_distance,
     build_route,
     corner_buildings,
     exit_for,
@@ -45,7 +46,8 @@ RSU_POSE = (0.0, 0.0, -np.pi / 2)  # world pose of the RSU: at the centre, its f
 WAYPOINT_LIMIT = 60.0  # [m] bound of the waypoint action space (far beyond 2 s at any reachable speed)
 INFO_KEYS = (
     "ds", "rc", "is", "collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive",
-    "offroad", "comm_rate", "comm_bytes", "speed", "progress", "route_length", "distance", "status", "time",
+    "collisions_connected", "offroad", "comm_rate", "comm_bytes", "speed", "progress", "route_length", "distance",
+    "status", "time",
 )
 
 
@@ -315,7 +317,9 @@ class V2XParallelEnv(ParallelEnv):
                 ego.crashed = True
                 v.score.collide("static", ego.speed)
             elif ego.crashed:
-                v.score.collide(self._collision_kind(ego), ego.speed)
+                partner = self._collision_partner(ego)
+                kind = "vru" if isinstance(partner, VulnerableRoadUser) else "vehicle"
+                v.score.collide(kind, ego.speed, connected=isinstance(partner, EgoVehicle))
 
     def _hits_building(self, ego: EgoVehicle) -> bool:
         if not self.buildings:
@@ -327,12 +331,18 @@ class V2XParallelEnv(ParallelEnv):
                 return True
         return False
 
-    def _collision_kind(self, ego: EgoVehicle) -> str:
+    def _collision_partner(self, ego: EgoVehicle):
+        """The crashed road user nearest to ``ego``'s footprint (highway-env marks both parties of a
+        collision as crashed but does not record who hit whom); None when there is none."""
         others = [o for o in self.world.road.vehicles if o is not ego and o.crashed]
         if not others:
-            return "vehicle"
-        nearest = min(others, key=lambda o: float(np.linalg.norm(o.position - ego.position)))
-        return "vru" if isinstance(nearest, VulnerableRoadUser) else "vehicle"
+            return None
+        corners = ego.polygon()[:4]
+
+        def gap(o) -> float:  # [m] between the two footprints (0 when they overlap), from corners and centres
+            return min(float(box_distance(np.vstack([corners, ego.position]), o).min()),
+                       float(box_distance(np.vstack([o.polygon()[:4], o.position]), ego).min()))
+        return min(others, key=gap)
 
     def _offroad(self, ego: EgoVehicle) -> bool:
         pos = ego.position
@@ -434,6 +444,7 @@ class V2XParallelEnv(ParallelEnv):
             "collisions_vru": float(sc.count("collision_vru")),
             "collisions_static": float(sc.count("collision_static")),
             "collisions_passive": float(sc.passive_collisions),
+            "collisions_connected": float(sc.connected_collisions),
             "offroad": float(sc.count("offroad")),
             "comm_rate": self.channel.last_comm_rate * self.channel.valid[a],
             "comm_bytes": float(self.channel.received_bytes[a]),
@@ -448,7 +459,8 @@ class V2XParallelEnv(ParallelEnv):
         if self.rsu_agent in self.agents:
             rows = list(per_vehicle.values())
             rsu = {k: float(np.mean([r[k] for r in rows])) for k in INFO_KEYS}
-            for k in ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive", "offroad"):
+            for k in ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive",
+                      "collisions_connected", "offroad"):
                 rsu[k] = float(sum(r[k] for r in rows))
             rsu["comm_rate"] = self.channel.last_comm_rate
             rsu["comm_bytes"] = float(self.channel.last_nbytes)

@@ -64,6 +64,7 @@ class RouteScore:
     infractions: list[str] = field(default_factory=list)
     status: str = "running"
     passive_collisions: int = 0  # collisions suffered while (nearly) standing still
+    connected_collisions: int = 0  # vehicle collisions whose partner is another connected vehicle
     _segment: int = 0
     _still_for: float = 0.0
     _offroad: bool = False
@@ -117,13 +118,16 @@ class RouteScore:
             self.status = "blocked"
         return dist
 
-    def collide(self, kind: str, speed: float) -> None:
-        """Record a collision (``vehicle``, ``vru`` or ``static``); a crash ends the route."""
+    def collide(self, kind: str, speed: float, connected: bool = False) -> None:
+        """Record a collision (``vehicle``, ``vru`` or ``static``; ``connected``: the other party is a connected
+        vehicle too, a diagnostic of how planners interact); a crash ends the route."""
         if self.done:
             return
         self.infractions.append(f"collision_{kind}")
         if speed < 0.5:
             self.passive_collisions += 1
+        if connected:
+            self.connected_collisions += 1
         self.status = "crashed"
 
     def timeout(self) -> None:

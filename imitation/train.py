@@ -233,8 +233,11 @@ def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
 def make_optimizer(params: list[nn.Parameter], cfg: OptimConfig, lr: float, total_steps: int):
     decay = [p for p in params if p.requires_grad and p.dim() >= 2]
     no_decay = [p for p in params if p.requires_grad and p.dim() < 2]
+    # fused: one kernel over all parameters instead of ~10 tensor ops per parameter (CPU and CUDA)
+    fused = all(p.device.type in ("cpu", "cuda") for p in decay + no_decay)
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(cfg.beta1, cfg.beta2))
+                             {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(cfg.beta1, cfg.beta2),
+                            fused=fused)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_lambda(s, cfg.warmup_steps, total_steps, cfg.min_lr_ratio))
     return opt, sched
@@ -613,7 +616,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 loss, parts, pout = model(batch, lam, drop)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip)
+                grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip, foreach=True)
                              if cfg.optim.grad_clip > 0 else torch.tensor(0.0))
                 opt.step()
                 sched.step()

@@ -33,8 +33,10 @@ def lambda_router(step: int, lambda_0: float, t_anneal: int) -> float:
 
 
 def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
-                step_weights: Sequence[float] | None = None) -> torch.Tensor:
-    """Mean L1 over (x, y) of valid waypoints; ``pred``/``target`` (B, T_f, 2), ``mask`` (B, T_f)."""
+                step_weights: Sequence[float] | None = None,
+                sample_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Weighted mean L1 over (x, y) of valid waypoints; ``pred``/``target`` (B, T_f, 2), ``mask`` (B, T_f),
+    ``step_weights`` (T_f,) per waypoint, ``sample_weights`` (B,) per sample (e.g. by scenario)."""
     B, T, _ = pred.shape
     err = (pred - target).abs().sum(-1)  # (B, T)
     w = pred.new_ones(T) if step_weights is None else pred.new_tensor(list(step_weights))
@@ -42,6 +44,8 @@ def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | N
         raise ValueError(f"loss.step_weights has {w.numel()} entries; the plan has {T} waypoints")
     m = pred.new_ones(B, T) if mask is None else mask.to(pred.dtype)
     weight = m * w  # (B, T)
+    if sample_weights is not None:
+        weight = weight * sample_weights.to(pred.dtype)[:, None]  # (B, T)
     return (err * weight).sum() / weight.sum().clamp_min(1e-6) / 2.0
 
 

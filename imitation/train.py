@@ -22,7 +22,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -74,6 +74,9 @@ class OptimConfig:
 @dataclass
 class LossConfig:
     step_weights: list[float] | None = None  # per-waypoint L1 weights (T_f values) or None = uniform
+    # per-scenario L1 weights of the samples, by scenario name (others 1): rare scenes where the RSU decides
+    # (ghost_pedestrian) get more of the gradient without more steps; the loss stays a weighted mean
+    scenario_weights: dict[str, float] = field(default_factory=dict)
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
     lambda_moe: float = 0.01  # weight of the Switch load-balance loss
@@ -86,6 +89,8 @@ class LossConfig:
         check_range("loss.n_clusters", self.n_clusters, 1)
         check_range("loss.lambda_router", self.lambda_router, 0.0)
         check_range("loss.lambda_moe", self.lambda_moe, 0.0)
+        for name, w in self.scenario_weights.items():
+            check_range(f"loss.scenario_weights.{name}", w, 0.0)
 
 
 @dataclass
@@ -317,16 +322,30 @@ class MetricsLog:
 # one step, validation
 
 
+def scenario_weight_table(weights: Mapping[str, float], scenario_names: Sequence[str]) -> torch.Tensor | None:
+    """(n_scenarios,) L1 weight per scenario index of the dataset (1 where ``weights`` names none), or None
+    when no weight is set; a name the dataset does not hold is an error naming the allowed ones."""
+    if not weights:
+        return None
+    unknown = sorted(set(weights) - set(scenario_names))
+    if unknown:
+        raise ValueError(f"loss.scenario_weights names {', '.join(unknown)}, which the dataset does not hold; "
+                         f"allowed: {', '.join(scenario_names)}")
+    return torch.tensor([float(weights.get(n, 1.0)) for n in scenario_names], dtype=torch.float32)
+
+
 class Objective(nn.Module):
     """The planner plus the imitation losses, so that DDP wraps one module and one forward."""
 
     def __init__(self, planner: nn.Module, cfg: LossConfig, centres: torch.Tensor, scale: torch.Tensor,
-                 top_k: dict[str, int], precision: str = "fp32") -> None:
+                 top_k: dict[str, int], precision: str = "fp32", scenario_weight: torch.Tensor | None = None) -> None:
         super().__init__()
         self.planner, self.cfg, self.top_k = planner, cfg, top_k
         self.bf16 = precision == "bf16"
         self.register_buffer("centres", centres)
         self.register_buffer("scale", scale)
+        # (n_scenarios,) L1 weight per scenario index (scenario_weight_table) or None: uniform
+        self.register_buffer("scenario_weight", scenario_weight, persistent=False)
 
     def forward(self, batch: dict[str, torch.Tensor], lam_router: float,
                 rsu_drop: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
@@ -338,7 +357,8 @@ class Objective(nn.Module):
             obs["rsu_valid"] = obs["rsu_valid"].masked_fill(rsu_drop[:, None].to(obs["rsu_valid"].device), 0)
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
-        l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights)
+        sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
+        l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
         zero = l1.new_zeros(())
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
                                 cfg.label_temperature)
@@ -523,6 +543,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                       "than the one its closed-loop evaluation uses (collect the data again to match)", stacklevel=2)
     if len(dataset) == 0:
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
+    scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
     if cfg.in_memory:
@@ -553,7 +574,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
     precision = resolve_precision(cfg.precision, device)
-    objective = Objective(planner, cfg.loss, centres, scale, top_k, precision).to(device)
+    objective = Objective(planner, cfg.loss, centres, scale, top_k, precision, scenario_weight).to(device)
     model: nn.Module = objective
     if ddp.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"

@@ -2,6 +2,7 @@
 
 import os
 import socket
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import torch.multiprocessing as tmp
 
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
-from d2p_rl.config import load_config, merge_config, to_dict
+from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.imitation.collect import CollectConfig, collect
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import fit_maneuver_clusters
@@ -22,6 +23,7 @@ from d2p_rl.imitation.train import (
     imitate,
     resolve_precision,
     rsu_dropout_mask,
+    scenario_weight_table,
 )
 from d2p_rl.model import build_planner, load_planner_config
 
@@ -111,6 +113,33 @@ def test_rsu_dropout_removes_the_road_stream_of_the_dropped_samples_only(data):
     torch.testing.assert_close(out.waypoints[drop], none.waypoints[drop], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out.waypoints[~drop], full.waypoints[~drop], rtol=1e-5, atol=1e-5)
     assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
+
+
+def test_scenario_weights_weight_the_l1_of_that_scenario_only(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    names = ds.scenario_names
+    batch["scenario"] = torch.tensor([0, 1, 0, 1, 0, 1]) % len(names)
+    planner = build_planner(load_planner_config("tiny")).eval()
+    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    heavy = {names[0]: 5.0}
+    table = scenario_weight_table(heavy, names)
+    assert table.tolist() == [5.0] + [1.0] * (len(names) - 1)
+    assert scenario_weight_table({}, names) is None
+    plain = Objective(planner, ImitateConfig().loss, *args)
+    weighted = Objective(planner, replace(ImitateConfig().loss, scenario_weights=heavy), *args,
+                         scenario_weight=table)
+    with torch.no_grad():
+        _, p_parts, out = plain(batch, 0.0)
+        _, w_parts, _ = weighted(batch, 0.0)
+    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
+    w = table[batch["scenario"]]
+    torch.testing.assert_close(w_parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(p_parts["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match=r"loss.scenario_weights names no_such_scene.*allowed: "):
+        scenario_weight_table({"no_such_scene": 2.0}, names)
+    with pytest.raises(ConfigError, match=r"loss.scenario_weights.ghost_pedestrian"):
+        merge_config(ImitateConfig, overrides=["loss.scenario_weights.ghost_pedestrian=-1"])
 
 
 def test_rsu_dropout_mask_is_seeded_per_step():

@@ -65,6 +65,19 @@ def test_waypoint_l1_mask_and_weights():
         waypoint_l1(pred, target, step_weights=[1.0] * 3)
 
 
+def test_waypoint_l1_sample_weights_give_the_weighted_mean_over_samples():
+    pred = torch.zeros(3, 10, 2)
+    target = torch.stack([torch.full((10, 2), v) for v in (1.0, 2.0, 4.0)])  # per-sample L1 1, 2, 4
+    w = torch.tensor([1.0, 3.0, 0.0])
+    assert waypoint_l1(pred, target, sample_weights=w).item() == pytest.approx((1 * 1 + 3 * 2) / 4)
+    assert waypoint_l1(pred, target, sample_weights=torch.ones(3)).item() == pytest.approx(
+        waypoint_l1(pred, target).item())
+    mask = torch.ones(3, 10)
+    mask[1, 5:] = 0  # sample 1 has half its waypoints: its weight counts per valid waypoint
+    expected = (1 * 1 * 10 + 3 * 2 * 5) / (10 + 3 * 5)
+    assert waypoint_l1(pred, target, mask, sample_weights=w).item() == pytest.approx(expected)
+
+
 def test_kmeans_clusters_separate_maneuvers():
     rng = np.random.default_rng(0)
     feats = np.concatenate([rng.normal(c, 0.01, size=(40, 2)) for c in ([-0.1, 2.0], [0, 0], [0.1, 5.0])])

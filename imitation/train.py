@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
-from d2p_rl.config import check_choice, check_range, load_config, to_dict, to_yaml
+from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.losses import (
@@ -74,8 +74,8 @@ class OptimConfig:
 @dataclass
 class LossConfig:
     step_weights: list[float] | None = None  # per-waypoint L1 weights (T_f values) or None = uniform
-    # per-scenario L1 weights of the samples, by scenario name (others 1): rare scenes where the RSU decides
-    # (ghost_pedestrian) get more of the gradient without more steps; the loss stays a weighted mean
+    # per-scenario L1 weights of the samples, by scenario name (others 1): rare scenes get more of the gradient
+    # without more steps; the loss stays a weighted mean (ghost_pedestrian x3 drove worse: README, session 9)
     scenario_weights: dict[str, float] = field(default_factory=dict)
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
@@ -329,7 +329,7 @@ def scenario_weight_table(weights: Mapping[str, float], scenario_names: Sequence
         return None
     unknown = sorted(set(weights) - set(scenario_names))
     if unknown:
-        raise ValueError(f"loss.scenario_weights names {', '.join(unknown)}, which the dataset does not hold; "
+        raise ConfigError(f"loss.scenario_weights names {', '.join(unknown)}, which the dataset does not hold; "
                          f"allowed: {', '.join(scenario_names)}")
     return torch.tensor([float(weights.get(n, 1.0)) for n in scenario_names], dtype=torch.float32)
 

@@ -136,7 +136,7 @@ def test_scenario_weights_weight_the_l1_of_that_scenario_only(data):
     w = table[batch["scenario"]]
     torch.testing.assert_close(w_parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(p_parts["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match=r"loss.scenario_weights names no_such_scene.*allowed: "):
+    with pytest.raises(ConfigError, match=r"loss.scenario_weights names no_such_scene.*allowed: "):
         scenario_weight_table({"no_such_scene": 2.0}, names)
     with pytest.raises(ConfigError, match=r"loss.scenario_weights.ghost_pedestrian"):
         merge_config(ImitateConfig, overrides=["loss.scenario_weights.ghost_pedestrian=-1"])

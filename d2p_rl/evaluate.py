@@ -31,12 +31,11 @@ from tqdm import tqdm
 
 from d2p_rl.config import ConfigError, check_choice, check_range, config_root, merge_config, to_dict, to_yaml
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
+from d2p_rl.envs.core import COUNT_KEYS
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
 
-COUNT_KEYS = ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive",
-              "collisions_connected", "offroad")
 STATUS_NAMES = {v: k for k, v in STATUS.items()}
 
 

@@ -49,6 +49,9 @@ INFO_KEYS = (
     "collisions_connected", "offroad", "comm_rate", "comm_bytes", "speed", "progress", "route_length", "distance",
     "status", "time",
 )
+COUNT_KEYS = ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive",
+              "collisions_connected", "offroad")
+"""The INFO_KEYS that count events: summed, not averaged, over the vehicles (the RSU's infos, evaluate)."""
 
 
 def vehicle_observation_space() -> gspaces.Dict:
@@ -459,8 +462,7 @@ class V2XParallelEnv(ParallelEnv):
         if self.rsu_agent in self.agents:
             rows = list(per_vehicle.values())
             rsu = {k: float(np.mean([r[k] for r in rows])) for k in INFO_KEYS}
-            for k in ("collisions_vehicle", "collisions_vru", "collisions_static", "collisions_passive",
-                      "collisions_connected", "offroad"):
+            for k in COUNT_KEYS:
                 rsu[k] = float(sum(r[k] for r in rows))
             rsu["comm_rate"] = self.channel.last_comm_rate
             rsu["comm_bytes"] = float(self.channel.last_nbytes)

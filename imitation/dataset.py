@@ -238,9 +238,7 @@ class ExpertDataset(Dataset):
         if self._mem is None:
             return collate([self[int(i)] for i in idx])
         out = gather_frames(self._mem, *self._memory_rows(idx))
-        out["scenario"], out["episode"], out["vehicle"] = self.scenario[idx], self.episode[idx], self.vehicle[idx]
-        out["route_id"], out["step"] = self.route_ids[idx], self._step[idx]
-        return out
+        return out | sample_meta(self, idx)
 
     def __len__(self) -> int:
         return len(self._row)
@@ -371,6 +369,12 @@ def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
     return mem
 
 
+def sample_meta(dataset: ExpertDataset | ConcatExpertDataset, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The per-sample index columns of a batch (scenario, episode, vehicle, route id, step) for ``idx`` (B,)."""
+    return {"scenario": dataset.scenario[idx], "episode": dataset.episode[idx], "vehicle": dataset.vehicle[idx],
+            "route_id": dataset.route_ids[idx], "step": dataset._step[idx]}
+
+
 def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: torch.Tensor,
                   rows: torch.Tensor) -> dict[str, torch.Tensor]:
     """The observation and label tensors of a batch from in-RAM frames (:func:`load_frames`): ``hist`` /
@@ -442,10 +446,7 @@ class ConcatExpertDataset(Dataset):
                 hist[sel], rsu_hist[sel], rows[sel] = self.datasets[int(k)]._memory_rows(local)
             mem = next(d._mem for d in self.datasets if d.episode_paths)
             out = gather_frames(mem, hist, rsu_hist, rows)
-            t = torch.from_numpy(idx)
-            out["scenario"], out["episode"], out["vehicle"] = self.scenario[t], self.episode[t], self.vehicle[t]
-            out["route_id"], out["step"] = self.route_ids[t], self._step[t]
-            return out
+            return out | sample_meta(self, torch.from_numpy(idx))
         order, parts = [], []
         for k in np.unique(which):
             sel = np.nonzero(which == k)[0]

@@ -35,6 +35,7 @@ from d2p_rl.envs.core import COUNT_KEYS
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
+from d2p_rl.imitation.ensemble import EnsembleConfig
 
 STATUS_NAMES = {v: k for k, v in STATUS.items()}
 
@@ -62,6 +63,7 @@ class EvalConfig:
     workers: int = 1  # processes running routes in parallel
     env: EnvConfig = field(default_factory=EnvConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)  # trained planners only (--checkpoint)
 
     def __post_init__(self) -> None:
         check_range("episodes", self.episodes, 1)
@@ -185,6 +187,15 @@ def print_table(summary: dict) -> None:
     row("vehicle_0 only", summary["vehicle_0"])
     if summary["n_failed"]:
         print(f"{summary['n_failed']} route(s) failed: see routes.csv")
+    if summary.get("ensemble"):
+        e = summary["ensemble"]
+        print(f"plans fused over time: window {e['window']}, decay {e['decay']} (ensemble.window=1 turns it off)")
+
+
+def _ensemble_of(policy_factory: PolicyFactory) -> dict | None:
+    """The temporal ensembling a policy factory drives with (recorded in the summary), None when none."""
+    ens = getattr(policy_factory, "ensemble", None)
+    return asdict(ens) if isinstance(ens, EnsembleConfig) and ens.enabled else None
 
 
 def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | None = None,
@@ -210,7 +221,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     summary = summarise(rows)
     summary.update({"benchmark": cfg.benchmark, "policy": label or cfg.policy, "episodes": cfg.episodes,
                     "n_vehicles": env["n_vehicles"], "wall_s": time.perf_counter() - t0,
-                    "channel": channel})
+                    "channel": channel, "ensemble": _ensemble_of(policy_factory)})
     print_table(summary)
     if out is not None:
         out = Path(out)
@@ -236,5 +247,6 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
     if checkpoint is not None:
         from d2p_rl.imitation.policy import CheckpointPolicyFactory
 
-        return evaluate_policy(cfg, CheckpointPolicyFactory(checkpoint), out, label=f"checkpoint {checkpoint}")
+        return evaluate_policy(cfg, CheckpointPolicyFactory(checkpoint, cfg.ensemble), out,
+                               label=f"checkpoint {checkpoint}")
     return evaluate_policy(cfg, POLICIES[cfg.policy], out)

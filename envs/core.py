@@ -39,6 +39,7 @@ from d2p_rl.envs.world import (
     build_route,
     corner_buildings,
     exit_for,
+    pose_of,
 )
 from d2p_rl.geometry import relative_pose, world_to_frame
 
@@ -178,7 +179,7 @@ class V2XParallelEnv(ParallelEnv):
         for a in live:
             v = self.vehicles[a]
             v.plan = plans[a]
-            v.follower.set_plan(plans[a], self._pose(v.ego))
+            v.follower.set_plan(plans[a], pose_of(v.ego))
         with self._timed("simulation"):
             self._simulate(live)
         self.step_count += 1
@@ -297,7 +298,7 @@ class V2XParallelEnv(ParallelEnv):
             for a in live:
                 v = self.vehicles[a]
                 if not v.ego.crashed:
-                    action = v.follower.control(self._pose(v.ego), v.ego.speed)
+                    action = v.follower.control(pose_of(v.ego), v.ego.speed)
                     v.accel = action["acceleration"]
                     v.ego.act(action)
             self.world.sim_step()
@@ -384,7 +385,7 @@ class V2XParallelEnv(ParallelEnv):
             index = {id(o): i for i, o in enumerate(vs)}
             rsu_frame = self.rasterizer.rsu_view(RSU_POSE, objects)
             live = [a for a in self.vehicle_agents if a in self.agents]
-            frames = {a: self.rasterizer.ego_view(self._pose(self.vehicles[a].ego), objects,
+            frames = {a: self.rasterizer.ego_view(pose_of(self.vehicles[a].ego), objects,
                                                   index.get(id(self.vehicles[a].ego)),
                                                   self.vehicles[a].route_raster) for a in live}
         for _ in range(S.T_HIST if first else 1):
@@ -404,7 +405,7 @@ class V2XParallelEnv(ParallelEnv):
                 obs[a] = {"bev": np.stack(self.rsu_history)}
                 continue
             v = self.vehicles[a]
-            pose = self._pose(v.ego)
+            pose = pose_of(v.ego)
             target_world = v.route.point_at(v.score.progress + self.config.target_distance)
             command = v.route.maneuver if v.score.progress < v.route.turn_end else "straight"
             valid = self.channel.valid[a]
@@ -470,10 +471,6 @@ class V2XParallelEnv(ParallelEnv):
             rsu["time"] = self.step_count * S.POLICY_DT
             infos[self.rsu_agent] = rsu
         return infos
-
-    @staticmethod
-    def _pose(vehicle) -> tuple[float, float, float]:
-        return float(vehicle.position[0]), float(vehicle.position[1]), float(vehicle.heading)
 
 
 def parallel_env(channel: ChannelConfig | dict | None = None, **config: Any) -> V2XParallelEnv:

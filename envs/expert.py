@@ -27,7 +27,7 @@ import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 
 from d2p_rl import spaces as S
-from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, box_distance
+from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, box_distance, pose_of
 from d2p_rl.geometry import frame_to_world, world_to_frame
 
 
@@ -124,7 +124,7 @@ class ExpertPolicy:
             speed = new_speed
             t += S.POLICY_DT
             waypoints.append(me.route.point_at(s))
-        return world_to_frame(np.array(waypoints), env._pose(ego)).astype(np.float32)
+        return world_to_frame(np.array(waypoints), pose_of(ego)).astype(np.float32)
 
     def _others(self, env, agent: str) -> list:
         """The road users ``agent`` plans around: all of them (privileged); subclasses may restrict it."""
@@ -229,7 +229,7 @@ def seen_objects(env, agent: str) -> list:
     """
     me = env.vehicles[agent]
     frame = me.history[-1]  # (C, H, W) current frame
-    pose = env._pose(me.ego)
+    pose = pose_of(me.ego)
     points = {}
     for layer in (_VEHICLE_LAYER, _VRU_LAYER):
         occupied = frame[layer] > 0  # (H, W)

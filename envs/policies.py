@@ -12,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from d2p_rl import spaces as S
+from d2p_rl.envs.world import pose_of
 from d2p_rl.geometry import world_to_frame
 
 
@@ -48,7 +49,7 @@ class RoutePolicy:
                 continue
             v = env.vehicles[a]
             pts = np.array([v.route.point_at(v.score.progress + d) for d in steps])
-            out[a] = world_to_frame(pts, env._pose(v.ego)).astype(np.float32)
+            out[a] = world_to_frame(pts, pose_of(v.ego)).astype(np.float32)
         return out
 
 

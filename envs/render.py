@@ -21,7 +21,7 @@ from d2p_rl.config import check_choice, check_range, to_yaml
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.core import RSU_POSE, V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
-from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser
+from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, pose_of
 from d2p_rl.geometry import RasterGrid, frame_to_world, world_to_frame
 
 COLORS = {
@@ -125,7 +125,7 @@ def _hidden_mask(env: V2XParallelEnv, agent: str, view_radius: float, scale: flo
     grid: RasterGrid = S.EGO_GRID
     u = (np.arange(size) + 0.5) / scale - view_radius
     wx, wy = np.meshgrid(u, u, indexing="xy")  # image rows follow world y
-    local = world_to_frame(np.stack([wx, wy], axis=-1), env._pose(v.ego))
+    local = world_to_frame(np.stack([wx, wy], axis=-1), pose_of(v.ego))
     rc = np.floor(grid.to_pixel(local) + 0.5).astype(int)
     inside = (rc[..., 0] >= 0) & (rc[..., 0] < grid.height) & (rc[..., 1] >= 0) & (rc[..., 1] < grid.width)
     hidden = np.zeros((size, size), bool)

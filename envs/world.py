@@ -128,6 +128,11 @@ class VulnerableRoadUser(Vehicle):
         self.on_state_update()
 
 
+def pose_of(vehicle: Vehicle) -> tuple[float, float, float]:
+    """(x [m], y [m], heading [rad]) of a highway-env vehicle: the frame its observations and plans are in."""
+    return float(vehicle.position[0]), float(vehicle.position[1]), float(vehicle.heading)
+
+
 def box_distance(point: np.ndarray, obj) -> float:
     """[m] from ``point`` to the rectangle of a highway-env road object (0 inside)."""
     c, s = np.cos(obj.heading), np.sin(obj.heading)

@@ -236,7 +236,8 @@ def closed_loop_eval(cfg: FinetuneConfig, checkpoint: Path, out: Path) -> dict:
 
     ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
                        [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
-    return evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint), out, label=f"finetune {checkpoint.name}")
+    return evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint, ecfg.ensemble), out,
+                           label=f"finetune {checkpoint.name}")
 
 
 def _eval_episodes(cfg: FinetuneConfig) -> int:

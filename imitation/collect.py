@@ -43,6 +43,7 @@ from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS
+from d2p_rl.envs.world import pose_of
 from d2p_rl.geometry import world_to_frame, wrap_angle
 from d2p_rl.imitation.dataset import (
     CURVATURE_FEATURES,
@@ -329,10 +330,6 @@ class EpisodeRecord:
     meta: dict
 
 
-def _pose(vehicle) -> tuple[float, float, float]:
-    return float(vehicle.position[0]), float(vehicle.position[1]), float(vehicle.heading)
-
-
 def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
     """Run episode ``index`` with ``cfg.policy`` and gather one frame per live vehicle per step."""
     spec = episode_spec(cfg, index)
@@ -352,7 +349,7 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             b["rsu_bev"].append(o["rsu_bev"][-1])
             for key in ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed"):
                 b[key].append(o[key])
-            b["pose"].append(_pose(env.vehicles[a].ego))
+            b["pose"].append(pose_of(env.vehicles[a].ego))
             b["step"].append(env.step_count)
 
     perturber = Perturber(cfg.perturb, spec.perturb_seed)

@@ -1,4 +1,5 @@
-"""A trained planner as an env policy: batched observations of the live vehicles in, waypoints out."""
+"""A trained planner as an env policy: batched observations of the live vehicles in, waypoints out
+(fused over time by :class:`~d2p_rl.imitation.ensemble.PlanEnsemble` when asked)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import torch
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import load_checkpoint, load_state_strict
 from d2p_rl.config import merge_config
+from d2p_rl.envs.world import pose_of
+from d2p_rl.imitation.ensemble import EnsembleConfig, PlanEnsemble
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig
 
@@ -32,18 +35,23 @@ def batch_observations(obs: dict[str, dict[str, np.ndarray]], agents: list[str],
 
 
 class PlannerPolicy:
-    """Drives every live vehicle with one planner (deterministic: the predicted waypoints)."""
+    """Drives every live vehicle with one planner (deterministic: the predicted waypoints, fused over time
+    when ``ensemble`` is enabled)."""
 
-    def __init__(self, planner: torch.nn.Module, device: torch.device | str = "cpu") -> None:
+    def __init__(self, planner: torch.nn.Module, device: torch.device | str = "cpu",
+                 ensemble: EnsembleConfig | None = None) -> None:
         self.planner = planner.to(device).eval()
         self.device = device
+        self.ensemble = PlanEnsemble(ensemble) if ensemble is not None and ensemble.enabled else None
 
     @classmethod
-    def from_checkpoint(cls, path: Path | str, device: str = "cpu") -> PlannerPolicy:
-        return cls(planner_from_checkpoint(path)[0], device)
+    def from_checkpoint(cls, path: Path | str, device: str = "cpu",
+                        ensemble: EnsembleConfig | None = None) -> PlannerPolicy:
+        return cls(planner_from_checkpoint(path)[0], device, ensemble)
 
     def reset(self, env) -> None:
-        pass
+        if self.ensemble is not None:
+            self.ensemble.reset()
 
     @torch.no_grad()
     def act(self, env, observations: dict) -> dict[str, np.ndarray]:
@@ -56,15 +64,18 @@ class PlannerPolicy:
         if not np.all(np.isfinite(wps)) or np.abs(wps).max() > limit:
             raise ValueError(f"planner produced waypoints outside the action space (max |w| = "
                              f"{np.nanmax(np.abs(wps)):.1f} m, limit {limit:.0f} m)")
-        return dict(zip(agents, wps))
+        if self.ensemble is None:
+            return dict(zip(agents, wps))
+        return {a: self.ensemble(a, env.step_count, w, pose_of(env.vehicles[a].ego)) for a, w in zip(agents, wps)}
 
 
 class CheckpointPolicyFactory:
     """Picklable factory (for evaluation worker processes) of a :class:`PlannerPolicy`."""
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, ensemble: EnsembleConfig | None = None) -> None:
         self.path = str(path)
+        self.ensemble = ensemble
         planner_from_checkpoint(self.path)  # fail here, in the parent process, on a bad checkpoint
 
     def __call__(self) -> PlannerPolicy:
-        return PlannerPolicy.from_checkpoint(self.path)
+        return PlannerPolicy.from_checkpoint(self.path, ensemble=self.ensemble)

@@ -744,5 +744,6 @@ def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path) -> dict:
 
     ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
                        [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
-    s = evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint), out, label=f"checkpoint {checkpoint.name}")
+    s = evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint, ecfg.ensemble), out,
+                        label=f"checkpoint {checkpoint.name}")
     return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed")}

@@ -6,23 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from d2p_rl.checkpoint import load_checkpoint, save_checkpoint
+from d2p_rl.checkpoint import load_checkpoint
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.envs import POLICIES, V2XParallelEnv
 from d2p_rl.imitation.collect import CollectConfig, DriverMix, collect, episode_spec
 from d2p_rl.imitation.dataset import ROUTE_BLOCK, ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.policy import PlannerPolicy
 from d2p_rl.imitation.train import ImitateConfig, imitate
-from d2p_rl.model import build_planner, load_planner_config
 
 
-@pytest.fixture(scope="module")
-def driver(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("driver") / "planner.pt"
-    mcfg = load_planner_config("tiny")
-    save_checkpoint(path, {"model": build_planner(mcfg).state_dict(), "model_config": to_dict(mcfg)})
-    return path
+@pytest.fixture()
+def driver(tiny_checkpoint):
+    return tiny_checkpoint
 
 
 def _dagger_cfg(driver, **kw) -> CollectConfig:

@@ -1,0 +1,80 @@
+"""Temporal ensembling of a trained planner's plans at deployment.
+
+The policy fuses each vehicle's newest plan with its recent ones (temporal ensembling, as ACT:
+Zhao et al., "Learning Fine-Grained Bimanual Manipulation with Low-Cost Hardware", RSS 2023): a plan made
+``a`` policy steps ago predicted, in its waypoint ``k + a``, where the vehicle should be at the time of the
+newest plan's waypoint ``k``; the fused waypoint is their weighted mean in the world frame. An imitation
+planner's plans jitter from step to step between the modes of the expert's data (go or yield at a conflict),
+and the follower would chase each one; fused, a decision is kept until several plans in a row revise it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from d2p_rl import spaces as S
+from d2p_rl.config import check_range
+from d2p_rl.geometry import frame_to_world, world_to_frame
+
+
+@dataclass
+class EnsembleConfig:
+    """Temporal ensembling of a trained planner's plans (module docstring); ``window: 1`` turns it off.
+
+    The defaults were picked on a tuning benchmark of 216 routes (seeds 30000-30011, disjoint from every
+    shipped benchmark) with the session-10 imitation planner: window 1 (off) 70.90 DS, (3, 0.5) 73.72,
+    (6, 0.5) 74.49, (6, 0.2) 76.83, (6, 0.0) 76.04, (10, 0.2) 75.94, (3, 1.0) 70.17 (README).
+    """
+
+    window: int = 6  # plans fused: the newest and the window - 1 before it (at most T_FUTURE)
+    decay: float = 0.2  # [1/step] a plan ``a`` policy steps old weighs exp(-decay * a)
+
+    def __post_init__(self) -> None:
+        check_range("ensemble.window", self.window, 1, S.T_FUTURE)
+        check_range("ensemble.decay", self.decay, 0.0)
+
+    @property
+    def enabled(self) -> bool:
+        return self.window > 1
+
+
+def ensemble_plans(plans: list[tuple[int, np.ndarray]], decay: float) -> np.ndarray:
+    """Fuse world-frame plans ``[(age, (T_f, 2)), ...]`` (the newest first, age 0) into one (T_f, 2) plan.
+
+    Waypoint k of the result is the mean of ``plan[k + age]`` over the plans that reach that far, weighted
+    by ``exp(-decay * age)``: every term predicts the same instant, ``(k + 1) * POLICY_DT`` after now.
+    """
+    newest = plans[0][1]
+    acc = np.array(newest, dtype=np.float64)  # (T_f, 2)
+    weight = np.ones(len(newest))  # (T_f,)
+    for age, plan in plans[1:]:
+        n = len(plan) - age  # waypoints of an old plan that still lie in the future
+        if n <= 0:
+            continue
+        w = math.exp(-decay * age)
+        acc[:n] += w * plan[age:]
+        weight[:n] += w
+    return acc / weight[:, None]
+
+
+class PlanEnsemble:
+    """Per-vehicle history of world-frame plans, fused by :func:`ensemble_plans` at every policy step."""
+
+    def __init__(self, cfg: EnsembleConfig) -> None:
+        self.cfg = cfg
+        self._history: dict[str, list[tuple[int, np.ndarray]]] = {}
+
+    def reset(self) -> None:
+        self._history = {}
+
+    def __call__(self, agent: str, step: int, waypoints: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+        """Fused (T_f, 2) plan in the ego frame at ``pose`` for the plan ``waypoints`` made at policy ``step``."""
+        history = self._history.setdefault(agent, [])
+        history.insert(0, (step, frame_to_world(np.asarray(waypoints, dtype=np.float64), pose)))
+        del history[self.cfg.window:]
+        recent = [(step - s, p) for s, p in history if step - s < len(waypoints)]
+        fused = ensemble_plans(recent, self.cfg.decay)
+        return world_to_frame(fused, pose).astype(np.float32)

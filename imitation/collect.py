@@ -59,6 +59,7 @@ from d2p_rl.imitation.dataset import (
     follower_version,
     load_manifest,
 )
+from d2p_rl.imitation.ensemble import EnsembleConfig
 
 MAX_LATENCY_MS = ChannelConfig().max_latency_ms
 LABELS = ("plan", "future")
@@ -107,6 +108,8 @@ class CollectConfig:
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
     driver: str = ""  # DAgger: a planner checkpoint that drives while `policy` labels ("" = `policy` drives)
     driver_mix: float = 0.3  # DAgger: probability that a vehicle's segment (perturb.segment) is driven by `policy`
+    driver_ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # DAgger: the
+    # driver's temporal ensembling (window 1: its plans as predicted); it plans only the segments it drives
     workers: int = 1  # episodes rolled out in parallel by this many spawned processes (1 thread each); the data
     # does not depend on it: episode i is a function of (seed, i)
 
@@ -196,16 +199,17 @@ def retime_plan(waypoints: np.ndarray, scale: float) -> np.ndarray:
     return out.astype(np.float32)
 
 
-_DRIVERS: dict[str, object] = {}
+_DRIVERS: dict[tuple, object] = {}
 
 
-def _driver(path: str):
-    """The DAgger driver of ``path``, loaded once per process."""
-    if path not in _DRIVERS:
+def _driver(path: str, ensemble: EnsembleConfig):
+    """The DAgger driver of ``path`` with ``ensemble``, loaded once per process."""
+    key = (path, ensemble.window, ensemble.decay)
+    if key not in _DRIVERS:
         from d2p_rl.imitation.policy import PlannerPolicy
 
-        _DRIVERS[path] = PlannerPolicy.from_checkpoint(path)
-    return _DRIVERS[path]
+        _DRIVERS[key] = PlannerPolicy.from_checkpoint(path, ensemble=ensemble)
+    return _DRIVERS[key]
 
 
 class SegmentDraws:
@@ -353,7 +357,9 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             b["step"].append(env.step_count)
 
     perturber = Perturber(cfg.perturb, spec.perturb_seed)
-    learner = _driver(cfg.driver) if cfg.driver else None
+    learner = _driver(cfg.driver, cfg.driver_ensemble) if cfg.driver else None
+    if learner is not None:
+        learner.reset(env)
     mixer = DriverMix(cfg.driver_mix, cfg.perturb.segment, spec.perturb_seed + 1) if learner is not None else None
     plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     record(obs)

@@ -73,6 +73,8 @@ class PlanEnsemble:
     def __call__(self, agent: str, step: int, waypoints: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
         """Fused (T_f, 2) plan in the ego frame at ``pose`` for the plan ``waypoints`` made at policy ``step``."""
         history = self._history.setdefault(agent, [])
+        if history and history[0][0] >= step:  # the step went back: a new episode
+            history.clear()
         history.insert(0, (step, frame_to_world(np.asarray(waypoints, dtype=np.float64), pose)))
         del history[self.cfg.window:]
         recent = [(step - s, p) for s, p in history if step - s < len(waypoints)]

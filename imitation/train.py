@@ -40,6 +40,7 @@ from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_stric
 from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
+from d2p_rl.imitation.ensemble import EnsembleConfig
 from d2p_rl.imitation.losses import (
     ade_fde,
     balance_loss,
@@ -117,6 +118,8 @@ class DaggerConfig:
     seed: int = 1000  # collection seed of round r: seed + r (the expert dataset's is its own config's)
     epochs: int = 2  # training epochs per round, over the union of the datasets
     lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
+    ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's
+    # temporal ensembling (d2p_rl.imitation.ensemble); window 1 = its plans as predicted
 
     def __post_init__(self) -> None:
         check_range("dagger.rounds", self.rounds, 0, 10)
@@ -510,7 +513,9 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
 
         ccfg = load_config(CollectConfig, "collect", cfg.data, [
             *cfg.data_overrides, f"episodes={cfg.dagger.episodes}", f"seed={cfg.dagger.seed + r}",
-            f"driver={driver}", f"driver_mix={cfg.dagger.mix}", "labels=plan", "perturb.prob=0.0"])
+            f"driver={driver}", f"driver_mix={cfg.dagger.mix}", "labels=plan", "perturb.prob=0.0",
+            f"driver_ensemble.window={cfg.dagger.ensemble.window}",
+            f"driver_ensemble.decay={cfg.dagger.ensemble.decay}"])
         collect(ccfg, out=root, resume=(root / "manifest.json").is_file())
     if dist.is_initialized():
         dist.barrier()

@@ -44,25 +44,37 @@ def test_driver_mix_is_seeded_and_segment_constant():
     assert all(float(DriverMix(0.0, 1.0, 0)(0, expert, learner)[v][0, 0]) == 1.0 for v in expert)
 
 
-def test_learner_drives_and_expert_plans_are_the_labels(driver, tmp_path):
-    cfg = _dagger_cfg(driver, driver_mix=0.0)  # the learner drives every step
-    collect(cfg, out=tmp_path)
-    # replay: the learner's plans are executed, the expert's are recorded
+def _replay_labels(cfg: CollectConfig, learner: PlannerPolicy) -> dict:
+    """The expert's plans along the episode that ``learner`` drives alone."""
     spec = episode_spec(cfg, 0)
     env = V2XParallelEnv(spec.env, spec.channel)
-    expert, learner = POLICIES["expert"](), PlannerPolicy.from_checkpoint(driver)
+    expert = POLICIES["expert"]()
     obs, _ = env.reset(seed=spec.env_seed)
+    learner.reset(env)
     labels = {}
     while env.agents:
         plans = expert.act(env, obs)
         labels.update({(a, env.step_count): w for a, w in plans.items()})
         obs, *_ = env.step(learner.act(env, obs))
+    return labels
+
+
+@pytest.mark.parametrize("window", [1, 4])
+def test_learner_drives_and_expert_plans_are_the_labels(driver, tmp_path, window):
+    """The learner (with its temporal ensembling, dagger.ensemble) drives; the expert's plans are the labels."""
+    cfg = _dagger_cfg(driver, driver_mix=0.0, driver_ensemble={"window": window, "decay": 0.2})
+    collect(cfg, out=tmp_path)
+    # replay: the learner's plans are executed, the expert's are recorded
+    labels = _replay_labels(cfg, PlannerPolicy.from_checkpoint(driver, ensemble=cfg.driver_ensemble))
     ds = ExpertDataset(tmp_path, min_future=1)
     assert len(ds) == len(labels)
     for i in range(len(ds)):
         item = ds[i]
         key = (f"vehicle_{int(item['vehicle'])}", int(item["step"]))
         np.testing.assert_array_equal(item["waypoints"].numpy(), labels[key])
+    if window > 1:  # the ensemble changed where the learner drove, hence the labels
+        raw = _replay_labels(cfg, PlannerPolicy.from_checkpoint(driver))
+        assert any(not np.array_equal(raw[k], labels[k]) for k in labels if k in raw)
     meta = json.loads(next((tmp_path / "episodes").glob("*/episode.json")).read_text())
     assert meta["learner_fraction"] == 1.0
 
@@ -102,7 +114,7 @@ def test_concat_dataset_keeps_routes_distinct_and_splits_per_part(tmp_path):
 def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     base = {"model": ["tiny"], "data": "smoke", "epochs": 1, "batch_size": 8, "val_fraction": 0.3, "log_every": 1,
             "eval_benchmark": "", "loss": {"router_anneal_steps": 10}, "checkpoint_every": 1000,
-            "dagger": {"rounds": 1, "episodes": 2, "epochs": 1}}
+            "dagger": {"rounds": 1, "episodes": 2, "epochs": 1, "ensemble": {"window": 3, "decay": 0.5}}}
     cfg = merge_config(ImitateConfig, base)
     summary = imitate(cfg, out=tmp_path)
     for f in ("round_0/best.pt", "round_0/summary.json", "dagger_1/manifest.json", "best.pt", "last.pt",
@@ -111,6 +123,7 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     assert summary["dagger"]["datasets"] == [str(tmp_path / "data"), str(tmp_path / "dagger_1")]
     manifest = json.loads((tmp_path / "dagger_1" / "manifest.json").read_text())
     assert manifest["config"]["driver"] == str(tmp_path / "round_0" / "best.pt")
+    assert manifest["config"]["driver_ensemble"] == {"window": 3, "decay": 0.5}  # dagger.ensemble reached it
     r0, final = load_checkpoint(tmp_path / "round_0" / "best.pt"), load_checkpoint(tmp_path / "last.pt")
     assert torch.equal(r0["kmeans_centres"], final["kmeans_centres"])  # the round kept the maneuver clusters
     n_union = len(ExpertDataset(tmp_path / "data")) + len(ExpertDataset(tmp_path / "dagger_1"))

@@ -25,8 +25,9 @@ class EnsembleConfig:
     """Temporal ensembling of a trained planner's plans (module docstring); ``window: 1`` turns it off.
 
     The defaults were picked on a tuning benchmark of 216 routes (seeds 30000-30011, disjoint from every
-    shipped benchmark) with the session-10 imitation planner: window 1 (off) 70.90 DS, (3, 0.5) 73.72,
-    (6, 0.5) 74.49, (6, 0.2) 76.83, (6, 0.0) 76.04, (10, 0.2) 75.94, (3, 1.0) 70.17 (README).
+    shipped benchmark, perfect V2X link) with the session-10 imitation planner: window 1 (off) 70.90 DS,
+    (3, 0.5) 73.72, (6, 0.5) 74.49, (6, 0.2) 76.83, (6, 0.0) 76.04, (10, 0.2) 75.94, (8, 0.3) 75.36,
+    (8, 0.1) 71.70, (3, 1.0) 70.17. On the held-out ``full`` benchmark: 67.32 off, 72.50 on (README).
     """
 
     window: int = 6  # plans fused: the newest and the window - 1 before it (at most T_FUTURE)

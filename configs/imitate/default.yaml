@@ -24,7 +24,8 @@ eval_benchmark: default
 eval_workers: 2
 # Two DAgger rounds after the behaviour-cloning epochs: best.pt drives (the expert takes 30 % of the 2 s
 # segments), the expert labels the states reached, training continues for 2 epochs on all data so far.
-# 25.1-29.3 min here from nothing (sessions 8-9, same computation; 37.3 min in session 5). A
+# 25.1-29.3 min from nothing on a machine with native bf16 (sessions 8-9, same computation; 37.3 min in
+# session 5), 33.9 min on an AVX2-only one (fp32, session 10). A
 # cheaper recipe (3 BC epochs, rounds of 80 episodes trained 1 epoch at lr x 0.5, 28.8 min in session 6)
 # drove worse: held-out full DS 67.03 vs 71.73, paired -4.70 (SE 2.37), crashes 130 vs 75 (README).
 dagger:

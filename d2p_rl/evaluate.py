@@ -245,8 +245,13 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
     if updates:
         cfg = merge_config(EvalConfig, {**asdict(cfg), **updates}, origin="evaluate flags")
     if checkpoint is not None:
-        from d2p_rl.imitation.policy import CheckpointPolicyFactory
-
-        return evaluate_policy(cfg, CheckpointPolicyFactory(checkpoint, cfg.ensemble), out,
-                               label=f"checkpoint {checkpoint}")
+        return evaluate_checkpoint(cfg, checkpoint, out, label=f"checkpoint {checkpoint}")
     return evaluate_policy(cfg, POLICIES[cfg.policy], out)
+
+
+def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | None = None,
+                        label: str | None = None) -> dict:
+    """Run the benchmark with a trained planner driving every vehicle, its plans fused as ``cfg.ensemble`` says."""
+    from d2p_rl.imitation.policy import CheckpointPolicyFactory
+
+    return evaluate_policy(cfg, CheckpointPolicyFactory(checkpoint, cfg.ensemble), out, label=label)

@@ -231,13 +231,11 @@ def plot_learning_curve(metrics_csv: Path, out_png: Path) -> None:
 
 def closed_loop_eval(cfg: FinetuneConfig, checkpoint: Path, out: Path) -> dict:
     """Evaluate the planner of ``checkpoint`` (deterministic) on the held-out benchmark; summary into ``out``."""
-    from d2p_rl.evaluate import EvalConfig, evaluate_policy
-    from d2p_rl.imitation.policy import CheckpointPolicyFactory
+    from d2p_rl.evaluate import EvalConfig, evaluate_checkpoint
 
     ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
                        [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
-    return evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint, ecfg.ensemble), out,
-                           label=f"finetune {checkpoint.name}")
+    return evaluate_checkpoint(ecfg, checkpoint, out, label=f"finetune {checkpoint.name}")
 
 
 def _eval_episodes(cfg: FinetuneConfig) -> int:

@@ -25,7 +25,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import astuple, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -204,7 +204,7 @@ _DRIVERS: dict[tuple, object] = {}
 
 def _driver(path: str, ensemble: EnsembleConfig):
     """The DAgger driver of ``path`` with ``ensemble``, loaded once per process."""
-    key = (path, ensemble.window, ensemble.decay)
+    key = (path, *astuple(ensemble))
     if key not in _DRIVERS:
         from d2p_rl.imitation.policy import PlannerPolicy
 

@@ -23,7 +23,7 @@ import os
 import time
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -514,8 +514,7 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
         ccfg = load_config(CollectConfig, "collect", cfg.data, [
             *cfg.data_overrides, f"episodes={cfg.dagger.episodes}", f"seed={cfg.dagger.seed + r}",
             f"driver={driver}", f"driver_mix={cfg.dagger.mix}", "labels=plan", "perturb.prob=0.0",
-            f"driver_ensemble.window={cfg.dagger.ensemble.window}",
-            f"driver_ensemble.decay={cfg.dagger.ensemble.decay}"])
+            *(f"driver_ensemble.{k}={v}" for k, v in asdict(cfg.dagger.ensemble).items())])
         collect(ccfg, out=root, resume=(root / "manifest.json").is_file())
     if dist.is_initialized():
         dist.barrier()
@@ -744,11 +743,9 @@ def specialisation_report(out: Path, val: dict, n_experts: int) -> dict:
 
 def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path) -> dict:
     """Evaluate ``checkpoint`` in closed loop on ``cfg.eval_benchmark``; the summary lands in ``out``."""
-    from d2p_rl.evaluate import EvalConfig, evaluate_policy
-    from d2p_rl.imitation.policy import CheckpointPolicyFactory
+    from d2p_rl.evaluate import EvalConfig, evaluate_checkpoint
 
     ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
                        [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
-    s = evaluate_policy(ecfg, CheckpointPolicyFactory(checkpoint, ecfg.ensemble), out,
-                        label=f"checkpoint {checkpoint.name}")
+    s = evaluate_checkpoint(ecfg, checkpoint, out, label=f"checkpoint {checkpoint.name}")
     return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed")}

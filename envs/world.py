@@ -70,6 +70,16 @@ class EgoVehicle(Vehicle):
     """A connected automated vehicle: highway-env's kinematic bicycle, steered by our waypoint follower."""
 
 
+def _take_impact(obj: Vehicle) -> None:
+    """highway-env's collision rule for a road user with its own ``step``: an ``impact`` (set by
+    ``handle_collisions`` when two bodies will intersect within the tick) means a crash, as in
+    ``Vehicle.step``. Without it the other party of such a collision was crashed one tick late or never,
+    so the ego's crash found no partner (scored a vehicle collision instead of a VRU one)."""
+    if obj.impact is not None:
+        obj.crashed = True
+    obj.impact = None
+
+
 class VulnerableRoadUser(Vehicle):
     """A cyclist or pedestrian moving along a polyline at constant speed; it stops when it collides."""
 
@@ -124,7 +134,7 @@ class VulnerableRoadUser(Vehicle):
             self.s += self.speed * dt
         pos, self.heading = self._pose_at(min(self.s, self.path_length))
         self.position = pos + (self.impact if self.impact is not None else 0.0)
-        self.impact = None
+        _take_impact(self)
         self.on_state_update()
 
 
@@ -166,7 +176,7 @@ class ParkedVehicle(Vehicle):
 
     def step(self, dt: float) -> None:
         self.speed = 0.0
-        self.impact = None
+        _take_impact(self)
         self.on_state_update()
 
     def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list[np.ndarray], list[float]]:

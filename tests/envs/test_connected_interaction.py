@@ -93,3 +93,27 @@ def test_hitting_a_parked_car_is_a_vehicle_collision_but_not_a_connected_one(cle
     score = env.vehicles["vehicle_0"].score
     assert score.status == "crashed" and score.count("collision_vehicle") == 1
     assert score.connected_collisions == 0
+
+
+
+@pytest.mark.parametrize("ped_speed, lead", [(2.0, 0.6), (1.0, 1.0)])
+def test_a_pedestrian_grazed_as_it_clears_the_lane_is_a_vru_collision(clear_scene, ped_speed, lead):
+    """The bonnet clips a pedestrian who has nearly crossed: highway-env's ``impact`` (bodies that will
+    intersect within the tick) crashes the car, and the pedestrian is crashed in the same tick, so the
+    collision is scored against a VRU (it was scored a vehicle collision with no partner before)."""
+    env = parallel_env(n_vehicles=1, scenario="occluded_crossing", traffic_scale=0.0)
+    env.reset(seed=2)
+    clear_scene(env)
+    v = env.vehicles["vehicle_0"]
+    _place(v, 10.0, 8.0)
+    ahead, h = v.route.point_at(22.0), v.ego.heading
+    left = np.array([-np.sin(h), np.cos(h)])
+    t_centre = (12.0 - v.ego.LENGTH / 2) / 8.0 - lead  # [s] the pedestrian is on the lane centre `lead` s early
+    ped = env.world.add_vru("pedestrian", np.stack([ahead + left * ped_speed * t_centre, ahead - left * 6.0]),
+                            speed=ped_speed)
+    plan = np.stack([[8.0 * 0.2 * (k + 1), 0.0] for k in range(10)]).astype(np.float32)  # on at 8 m/s
+    while env.agents and not v.score.done:
+        env.step({"vehicle_0": plan})
+    assert v.score.status == "crashed" and v.score.infractions == ["collision_vru"]
+    assert v.score.connected_collisions == 0
+    assert ped.crashed  # and so stops (VulnerableRoadUser.step)

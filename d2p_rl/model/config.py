@@ -25,7 +25,7 @@ from d2p_rl.config import config_root, merge_config, resolve_config_path
 CONFIG_DIR = config_root() / "model"
 """Where the named model YAMLs live (``configs/model/<name>.yaml``, shipped as ``d2p_rl.configs``)."""
 
-FUSION_KINDS = ("planning", "perception", "late", "none")
+FUSION_KINDS = ("planning", "perception", "late", "planning_late", "none")
 HEAD_KINDS = ("ar", "mlp")
 PURIFY_KINDS = ("topk", "none")
 FFN_KINDS = ("moe", "dense")
@@ -238,7 +238,8 @@ class PlannerConfig:
 
     - ``fusion``: ``planning`` (D2P: two streams, fused by the decoder), ``perception`` (CoDriving-like
       fixed learned weights on the BEV features, one stream), ``late`` (RSU objects merged into the ego
-      raster, one stream), ``none`` (single agent).
+      raster, one stream), ``planning_late`` (D2P with the RSU objects also merged into the ego raster),
+      ``none`` (single agent).
     - ``head``: ``ar`` (LLaMA-style decoder with the hybrid mask) or ``mlp`` (the ``no_ar`` ablation).
 
     ``waypoint_scale`` [m]: the head predicts waypoints / waypoint_scale, so an O(1) output covers the

@@ -15,6 +15,12 @@ part: pose warp onwards). Picked by ``PlannerConfig.fusion`` from :data:`FUSIONS
   learned per-channel weights, normalised over the agents that cover each cell; one stream after that.
 - ``late``: RSU object layers (vehicles, VRUs, vx, vy) are warped into the ego raster and merged; one
   stream.
+- ``planning_late``: D2P whose ego stream reads the ego raster with the RSU's objects merged in as ``late``
+  does (an object the RSU sees and the ego does not is drawn where the ego would see it), besides the road
+  stream fused at the planning stage. Our rasters are object-level (the paper's RSU sends LiDAR BEV
+  features), so a pedestrian the RSU sees is one 1 m pixel that the road stream's 4 m cells and 4 purified
+  channels dilute; merged into the ego raster it reaches the ego stream, which already brakes for the VRUs
+  it sees itself.
 - ``none``: the ego stream alone (single-agent baseline).
 
 ``rsu_valid = 0`` removes the road contribution exactly: the pose is zeroed before warping (garbage or
@@ -168,10 +174,20 @@ class PlanningFusion(nn.Module):
         """RSU rasters (B_r, T, C, H, W) uint8 -> motion features in the RSU frame (B_r, C_m, h, w)."""
         return self.road_motion(self.road_stream(raster_to_float(rsu_bev)))
 
+    def ego_raster(self, obs: Mapping[str, torch.Tensor], road, valid: torch.Tensor,
+                   pose: torch.Tensor) -> torch.Tensor:
+        """The ego stream's input (B, T, C, H, W) float: the vehicle's own raster."""
+        return raster_to_float(obs["bev"])
+
+    def road_motion_of(self, road) -> torch.Tensor:
+        """The road motion features out of what :meth:`encode_road` returned."""
+        return road
+
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
-        ego = self.ego(raster_to_float(obs["bev"]))  # tokens (B, k_e, d)
+        ego = self.ego(self.ego_raster(obs, road, valid, pose))  # tokens (B, k_e, d)
+        road = self.road_motion_of(road)  # (B_r, C_m, h_r, w_r) in the RSU frame
         road_map = self.warp(road, pose, self.ego_size)  # (B, C_m, h, w) in the ego grid
         road_map = torch.where(valid[:, None, None, None], road_map, torch.zeros_like(road_map))
         rd = self.road_tokenizer(road_map)  # tokens (B, k_r, d)
@@ -204,18 +220,16 @@ class NoFusion(nn.Module):
         return StreamTokens(ego.tokens, mask, self.types, logits, experts)
 
 
-class LateFusion(nn.Module):
-    """Late (object-level) fusion: RSU object layers are warped into the ego raster and merged.
+class ObjectMerge(nn.Module):
+    """RSU object layers warped into the ego raster and merged (``PlannerConfig.late``).
 
     Object layers merge by max; velocity layers (assumed in the RSU frame's axes, as every raster is in
     its own frame) are rotated into the ego axes and used where the RSU sees an object the ego does not.
-    Then the single ego stream runs on the merged raster.
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
         lc = cfg.late
-        self.ego = EgoStream(cfg)
         self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, lc.warp_mode)
         rsu_names = list(lc.object_channels) + list(lc.velocity_channels)
         self.register_buffer(
@@ -233,14 +247,12 @@ class LateFusion(nn.Module):
         )
         self.n_obj = len(lc.object_channels)
         self.size = spaces.EGO_GRID.shape
-        self.n_tokens = self.ego.n_tokens
-        self.register_buffer("types", torch.tensor([EGO] * self.n_tokens), persistent=False)
 
-    def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
+    def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers as float (B_r, T, n, H, W)."""
         return raster_to_float(rsu_bev.index_select(2, self.rsu_index))
 
-    def merge(
+    def forward(
         self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
     ) -> torch.Tensor:
         """Ego raster (B, T, C, H, W) float + RSU layers (B_r, T, n, H_r, W_r) -> merged ego raster."""
@@ -266,6 +278,21 @@ class LateFusion(nn.Module):
         merged = bev.index_copy(2, self.obj_index, torch.maximum(obj_e, obj_r))
         return merged.index_copy(2, self.vel_index, vel)  # (B, T, C, H, W)
 
+
+class LateFusion(nn.Module):
+    """Late (object-level) fusion: RSU object layers are merged into the ego raster (:class:`ObjectMerge`),
+    then the single ego stream runs on the merged raster."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        self.ego = EgoStream(cfg)
+        self.merge = ObjectMerge(cfg)
+        self.n_tokens = self.ego.n_tokens
+        self.register_buffer("types", torch.tensor([EGO] * self.n_tokens), persistent=False)
+
+    def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
+        return self.merge.encode(rsu_bev)
+
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
@@ -273,6 +300,26 @@ class LateFusion(nn.Module):
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
         return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+
+
+class PlanningLateFusion(PlanningFusion):
+    """``planning_late``: D2P (:class:`PlanningFusion`) whose ego stream reads the ego raster with the RSU's
+    objects merged in (:class:`ObjectMerge`); the road stream and the planning-stage fusion are unchanged."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__(cfg)
+        self.merge = ObjectMerge(cfg)
+
+    def encode_road(self, rsu_bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (road motion features (B_r, C_m, h, w), RSU object layers (B_r, T, n, H, W))."""
+        return super().encode_road(rsu_bev), self.merge.encode(rsu_bev)
+
+    def ego_raster(self, obs: Mapping[str, torch.Tensor], road, valid: torch.Tensor,
+                   pose: torch.Tensor) -> torch.Tensor:
+        return self.merge(raster_to_float(obs["bev"]), road[1], valid, pose)
+
+    def road_motion_of(self, road) -> torch.Tensor:
+        return road[0]
 
 
 class PerceptionFusion(nn.Module):
@@ -324,6 +371,7 @@ FUSIONS: dict[str, type[nn.Module]] = {
     "planning": PlanningFusion,
     "perception": PerceptionFusion,
     "late": LateFusion,
+    "planning_late": PlanningLateFusion,
     "none": NoFusion,
 }
 """``PlannerConfig.fusion`` -> fusion strategy."""

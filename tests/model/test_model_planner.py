@@ -11,9 +11,11 @@ from d2p_rl.model import PlannerConfig, build_planner, load_planner_config
 from d2p_rl.model.bench import random_observation
 from d2p_rl.model.config import CONFIG_DIR
 from d2p_rl.model.decoder import EGO, ROAD, TARGET
+from d2p_rl.model.encoder import raster_to_float
+from d2p_rl.model.fusion import rsu_link
 
-VARIANTS = ["default", "single", "late_fusion", "perception_fusion", "no_moe", "no_purify", "no_ar"]
-TWO_STREAM = {"default", "no_moe", "no_purify", "no_ar"}
+VARIANTS = ["default", "single", "late_fusion", "perception_fusion", "d2p_late", "no_moe", "no_purify", "no_ar"]
+TWO_STREAM = {"default", "d2p_late", "no_moe", "no_purify", "no_ar"}
 
 
 def _tiny(variant: str):
@@ -109,7 +111,7 @@ def test_rsu_invalid_is_finite_and_ignores_rsu_content(variant: str):
         assert (c.waypoints - a.waypoints).abs().max() > 1e-6
 
 
-@pytest.mark.parametrize("variant", ["default", "late_fusion", "perception_fusion", "single"])
+@pytest.mark.parametrize("variant", ["default", "late_fusion", "perception_fusion", "d2p_late", "single"])
 def test_road_stream_encoded_once_equals_per_vehicle(variant: str):
     planner = _tiny(variant).eval()
     n = 3
@@ -124,7 +126,7 @@ def test_road_stream_encoded_once_equals_per_vehicle(variant: str):
 
 
 def test_param_groups_partition_and_router_is_the_gates():
-    for variant in ("default", "no_moe", "no_ar", "perception_fusion"):
+    for variant in ("default", "no_moe", "no_ar", "perception_fusion", "d2p_late"):
         planner = _tiny(variant)
         groups = planner.param_groups()
         assert {"decoder", "router"} <= set(groups)
@@ -153,3 +155,17 @@ def test_raster_to_float_converts_once_to_the_autocast_dtype():
     assert half.dtype == torch.bfloat16
     assert torch.equal(half, ref.to(torch.bfloat16))
     assert half.min() == 0 and half.max() == 1
+
+
+def test_d2p_late_merges_an_rsu_only_object_into_the_ego_stream_input():
+    """``planning_late``'s ego stream reads the raster ``late_fusion`` builds (the same merge), while the road
+    stream is D2P's."""
+    d2p_late, late = _tiny("d2p_late").eval(), _tiny("late_fusion").eval()
+    obs = random_observation(2, generator=torch.Generator().manual_seed(4))
+    valid, pose = rsu_link(obs)
+    road = d2p_late.encode_road(obs["rsu_bev"])
+    merged = d2p_late.fusion.ego_raster(obs, road, valid, pose)
+    expected = late.fusion.merge(raster_to_float(obs["bev"]), late.encode_road(obs["rsu_bev"]), valid, pose)
+    torch.testing.assert_close(merged, expected)
+    assert not torch.equal(merged, raster_to_float(obs["bev"]))
+    assert road[0].shape[1] == d2p_late.cfg.road_motion.out_channels

@@ -32,15 +32,10 @@ class EnsembleConfig:
 
     window: int = 6  # plans fused: the newest and the window - 1 before it (at most T_FUTURE)
     decay: float = 0.2  # [1/step] a plan ``a`` policy steps old weighs exp(-decay * a)
-    # [m] > 0: a newest plan whose waypoints lie this much closer on average than the fused plan's is taken as
-    # it is and the history restarts from it, so a sudden stop (a pedestrian stepping out) is not averaged with the
-    # older plans that drove on; 0: off (every plan is fused)
-    brake_margin: float = 0.0
 
     def __post_init__(self) -> None:
         check_range("ensemble.window", self.window, 1, S.T_FUTURE)
         check_range("ensemble.decay", self.decay, 0.0)
-        check_range("ensemble.brake_margin", self.brake_margin, 0.0)
 
     @property
     def enabled(self) -> bool:
@@ -66,13 +61,6 @@ def ensemble_plans(plans: list[tuple[int, np.ndarray]], decay: float) -> np.ndar
     return acc / weight[:, None]
 
 
-def plan_reach(plan: np.ndarray, pose: tuple[float, float, float]) -> float:
-    """[m] mean straight-line distance from the vehicle at ``pose`` to the waypoints of a world-frame plan:
-    how far it goes, weighing the near waypoints (which the follower tracks) as much as the far ones (the
-    last waypoint of a fused plan is the newest plan's alone)."""
-    return float(np.mean(np.hypot(plan[:, 0] - pose[0], plan[:, 1] - pose[1])))
-
-
 class PlanEnsemble:
     """Per-vehicle history of world-frame plans, fused by :func:`ensemble_plans` at every policy step."""
 
@@ -92,8 +80,4 @@ class PlanEnsemble:
         del history[self.cfg.window:]
         recent = [(step - s, p) for s, p in history if step - s < len(waypoints)]
         fused = ensemble_plans(recent, self.cfg.decay)
-        newest = history[0][1]
-        if self.cfg.brake_margin > 0 and plan_reach(newest, pose) < plan_reach(fused, pose) - self.cfg.brake_margin:
-            del history[1:]  # the stop is a new decision: it is not outvoted by the plans before it
-            fused = newest
         return world_to_frame(fused, pose).astype(np.float32)

@@ -105,35 +105,8 @@ def test_a_lagging_plan_slows_the_fused_one():
     assert out[-1, 0] == pytest.approx(go[-1, 0], abs=1e-4)
 
 
-def _cruise_then(ens: PlanEnsemble, last: np.ndarray, speed: float = 8.0) -> tuple[np.ndarray, tuple]:
-    """Five plans at ``speed`` with the vehicle driving them, then ``last``: (fused plan, pose)."""
-    for step in range(5):
-        ens("v", step, _straight(speed), (speed * S.POLICY_DT * step, 0.0, 0.0))
-    pose = (speed * S.POLICY_DT * 5, 0.0, 0.0)
-    return ens("v", 5, last, pose), pose
-
-
-def test_a_sudden_stop_is_averaged_away_without_a_brake_margin():
-    stop = _straight(1.0)  # [m] 2 m in 2 s, where the plans before it went 16 m
-    out, _ = _cruise_then(PlanEnsemble(EnsembleConfig(window=6, decay=0.2)), stop)
-    assert out[0, 0] > 3.0 * stop[0, 0]
-
-
-def test_a_brake_margin_takes_a_sudden_stop_as_it_is_and_restarts_the_history():
-    ens = PlanEnsemble(EnsembleConfig(window=6, decay=0.2, brake_margin=2.0))
-    stop = _straight(1.0)
-    out, pose = _cruise_then(ens, stop)
-    np.testing.assert_allclose(out, stop, atol=1e-4)
-    assert len(ens._history["v"]) == 1
-    slower = _straight(7.5)  # 1 m shorter than the fused plan: within the margin, fused as before
-    out, _ = _cruise_then(PlanEnsemble(EnsembleConfig(window=6, decay=0.2, brake_margin=2.0)), slower)
-    ref, _ = _cruise_then(PlanEnsemble(EnsembleConfig(window=6, decay=0.2)), slower)
-    np.testing.assert_allclose(out, ref, atol=1e-6)
-    assert not np.allclose(out, slower, atol=1e-3)
-
-
 @pytest.mark.parametrize("key,value,allowed", [("window", 0, "[1, 10]"), ("window", 11, "[1, 10]"),
-                                               ("decay", -0.1, "[0.0, inf]"), ("brake_margin", -1.0, "[0.0, inf]")])
+                                               ("decay", -0.1, "[0.0, inf]")])
 def test_bad_ensemble_config_names_the_field(key, value, allowed):
     with pytest.raises((ConfigError, ValueError), match=rf"ensemble\.{key}.*{re.escape(allowed)}"):
         merge_config(EvalConfig, {"ensemble": {key: value}}, origin="test")
@@ -145,7 +118,7 @@ def test_evaluate_records_the_ensemble(tiny_checkpoint, tmp_path):
 
     cfg = merge_config(EvalConfig, {"benchmark": "smoke", "ensemble": {"window": 4, "decay": 0.5}}, origin="test")
     summary = evaluate_policy(cfg, CheckpointPolicyFactory(tiny_checkpoint, cfg.ensemble), tmp_path)
-    assert summary["ensemble"] == {"window": 4, "decay": 0.5, "brake_margin": 0.0}
+    assert summary["ensemble"] == {"window": 4, "decay": 0.5}
     assert summary["n_failed"] == 0
     off = merge_config(EvalConfig, {"benchmark": "smoke", "ensemble": {"window": 1}}, origin="test")
     assert evaluate_policy(off, CheckpointPolicyFactory(tiny_checkpoint, off.ensemble))["ensemble"] is None

@@ -49,6 +49,9 @@ from d2p_rl.model.warp import PoseWarp
 VELOCITY_ZERO = 128.0 / 255.0
 """Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
 
+RoadFeatures = torch.Tensor | tuple[torch.Tensor, ...]
+"""What a fusion's ``encode_road`` returns and its ``forward`` takes back as ``road``."""
+
 
 class StreamTokens(NamedTuple):
     """tokens (B, n, d); mask (B, n) bool, True = valid; types (n,) EGO / ROAD; router outputs by
@@ -174,16 +177,16 @@ class PlanningFusion(nn.Module):
         """RSU rasters (B_r, T, C, H, W) uint8 -> motion features in the RSU frame (B_r, C_m, h, w)."""
         return self.road_motion(self.road_stream(raster_to_float(rsu_bev)))
 
-    def ego_raster(self, obs: Mapping[str, torch.Tensor], road, valid: torch.Tensor,
+    def ego_raster(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures, valid: torch.Tensor,
                    pose: torch.Tensor) -> torch.Tensor:
         """The ego stream's input (B, T, C, H, W) float: the vehicle's own raster."""
         return raster_to_float(obs["bev"])
 
-    def road_motion_of(self, road) -> torch.Tensor:
+    def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         """The road motion features out of what :meth:`encode_road` returned."""
         return road
 
-    def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
+    def forward(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
         ego = self.ego(self.ego_raster(obs, road, valid, pose))  # tokens (B, k_e, d)
@@ -314,11 +317,11 @@ class PlanningLateFusion(PlanningFusion):
         """-> (road motion features (B_r, C_m, h, w), RSU object layers (B_r, T, n, H, W))."""
         return super().encode_road(rsu_bev), self.merge.encode(rsu_bev)
 
-    def ego_raster(self, obs: Mapping[str, torch.Tensor], road, valid: torch.Tensor,
+    def ego_raster(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures, valid: torch.Tensor,
                    pose: torch.Tensor) -> torch.Tensor:
         return self.merge(raster_to_float(obs["bev"]), road[1], valid, pose)
 
-    def road_motion_of(self, road) -> torch.Tensor:
+    def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         return road[0]
 
 

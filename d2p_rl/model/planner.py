@@ -24,7 +24,7 @@ from torch import nn
 from d2p_rl.model.config import ConditionConfig, PlannerConfig
 from d2p_rl.model.decoder import HEADS, TARGET
 from d2p_rl.model.encoder import BEVEncoder
-from d2p_rl.model.fusion import FUSIONS
+from d2p_rl.model.fusion import FUSIONS, RoadFeatures
 from d2p_rl.model.layers import init_weights
 from d2p_rl.model.moe import MoE
 from d2p_rl.model.motion import MotionNetwork
@@ -89,13 +89,13 @@ class Planner(nn.Module):
         self.waypoint_scale = cfg.waypoint_scale
         init_weights(self)
 
-    def encode_road(self, rsu_bev: torch.Tensor | None) -> torch.Tensor | None:
+    def encode_road(self, rsu_bev: torch.Tensor | None) -> RoadFeatures | None:
         """The per-RSU-message part of the road stream, (B_r, T, C, H, W) uint8 -> road features (or None
         for the single-agent planner). Pass the result as ``road=`` to ``forward``; B_r = 1 is shared by
         every vehicle of the batch."""
         return self.fusion.encode_road(rsu_bev)
 
-    def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor | None = None) -> PlannerOutput:
+    def forward(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures | None = None) -> PlannerOutput:
         """obs: vehicle observations (``d2p_rl.spaces.VEHICLE_OBS_KEYS``), batched (B, ...). ``rsu_bev``
         may be omitted when ``road`` (from :meth:`encode_road`) is given or the planner is single-agent."""
         B = obs["bev"].shape[0]

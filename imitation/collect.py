@@ -545,7 +545,10 @@ def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
         raise ConfigError(f"--resume: {root} was collected with follower version {follower_version(manifest)}, "
                           f"this code drives with version {FOLLOWER_VERSION}; the episodes would not match: "
                           "collect into a new --out")
-    old = _flatten(manifest["config"])
+    # a field added to CollectConfig after the dataset was written counts as its default (new fields default
+    # to the old behaviour, e.g. driver_ensemble off), so an older dataset stays resumable
+    defaults = _flatten(json.loads(json.dumps(to_dict(CollectConfig()))))
+    old = {**defaults, **_flatten(manifest["config"])}
     new = _flatten(json.loads(json.dumps(to_dict(cfg))))
     free = {"episodes", "workers"}  # neither shapes an episode
     diff = sorted(k for k in set(old) | set(new) if k not in free and old.get(k) != new.get(k))

@@ -223,6 +223,19 @@ def test_existing_dataset_needs_resume_and_the_same_config(tmp_path):
         collect(small_config(env={"n_vehicles": 3, "duration": 3.0}), out=tmp_path, resume=True)
 
 
+def test_a_dataset_written_before_a_config_field_existed_still_resumes(tmp_path):
+    """A manifest without a field added later (``driver_ensemble``, session 10) reads as that field's default."""
+    cfg = small_config()
+    collect(cfg, out=tmp_path)
+    path = tmp_path / "manifest.json"
+    manifest = json.loads(path.read_text())
+    del manifest["config"]["driver_ensemble"]
+    path.write_text(json.dumps(manifest))
+    assert collect(dataclasses.replace(cfg, episodes=2), out=tmp_path, resume=True)["new_episodes"] == 1
+    with pytest.raises(ConfigError, match="driver_ensemble.window"):
+        collect(small_config(episodes=3, driver_ensemble={"window": 4}), out=tmp_path, resume=True)
+
+
 def test_resume_on_an_empty_directory_starts_fresh(tmp_path):
     summary = collect(small_config(), out=tmp_path / "new", resume=True)
     assert summary["new_episodes"] == 1

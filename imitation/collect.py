@@ -547,9 +547,11 @@ def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
                           "collect into a new --out")
     # a field added to CollectConfig after the dataset was written counts as its default (new fields default
     # to the old behaviour, e.g. driver_ensemble off), so an older dataset stays resumable
-    defaults = _flatten(json.loads(json.dumps(to_dict(CollectConfig()))))
-    old = {**defaults, **_flatten(manifest["config"])}
-    new = _flatten(json.loads(json.dumps(to_dict(cfg))))
+    def flat(c: CollectConfig) -> dict:  # as the manifest stores it (JSON types: tuples become lists)
+        return _flatten(json.loads(json.dumps(to_dict(c))))
+
+    old = {**flat(CollectConfig()), **_flatten(manifest["config"])}
+    new = flat(cfg)
     free = {"episodes", "workers"}  # neither shapes an episode
     diff = sorted(k for k in set(old) | set(new) if k not in free and old.get(k) != new.get(k))
     if diff:

@@ -19,8 +19,8 @@ part: pose warp onwards). Picked by ``PlannerConfig.fusion`` from :data:`FUSIONS
   does (an object the RSU sees and the ego does not is drawn where the ego would see it), besides the road
   stream fused at the planning stage. Our rasters are object-level (the paper's RSU sends LiDAR BEV
   features), so a pedestrian the RSU sees is one 1 m pixel that the road stream's 4 m cells and 4 purified
-  channels dilute; merged into the ego raster it reaches the ego stream, which already brakes for the VRUs
-  it sees itself.
+  channels dilute; merged, it reaches the ego stream at full resolution. Measured in session 11 (README): it
+  leans on the RSU more than ``planning`` but drives no better (``full`` -3.72 DS, SE 1.85).
 - ``none``: the ego stream alone (single-agent baseline).
 
 ``rsu_valid = 0`` removes the road contribution exactly: the pose is zeroed before warping (garbage or

@@ -8,6 +8,7 @@ counted in ``collisions_connected``."""
 import numpy as np
 import pytest
 
+from d2p_rl import spaces as S
 from d2p_rl.envs import parallel_env
 from d2p_rl.envs.expert import ExpertConfig, ExpertPolicy
 from d2p_rl.envs.policies import POLICIES
@@ -95,7 +96,6 @@ def test_hitting_a_parked_car_is_a_vehicle_collision_but_not_a_connected_one(cle
     assert score.connected_collisions == 0
 
 
-
 @pytest.mark.parametrize("ped_speed, lead", [(2.0, 0.6), (1.0, 1.0)])
 def test_a_pedestrian_grazed_as_it_clears_the_lane_is_a_vru_collision(clear_scene, ped_speed, lead):
     """The bonnet clips a pedestrian who has nearly crossed: highway-env's ``impact`` (bodies that will
@@ -111,7 +111,8 @@ def test_a_pedestrian_grazed_as_it_clears_the_lane_is_a_vru_collision(clear_scen
     t_centre = (12.0 - v.ego.LENGTH / 2) / 8.0 - lead  # [s] the pedestrian is on the lane centre `lead` s early
     ped = env.world.add_vru("pedestrian", np.stack([ahead + left * ped_speed * t_centre, ahead - left * 6.0]),
                             speed=ped_speed)
-    plan = np.stack([[8.0 * 0.2 * (k + 1), 0.0] for k in range(10)]).astype(np.float32)  # on at 8 m/s
+    t = (np.arange(S.T_FUTURE) + 1) * S.POLICY_DT
+    plan = np.stack([8.0 * t, np.zeros_like(t)], axis=1).astype(np.float32)  # straight on at 8 m/s
     while env.agents and not v.score.done:
         env.step({"vehicle_0": plan})
     assert v.score.status == "crashed" and v.score.infractions == ["collision_vru"]

@@ -106,6 +106,9 @@ class CollectConfig:
     policy: str = "expert"  # a name in d2p_rl.envs.POLICIES
     labels: str = "plan"  # "plan": the policy's plan at t; "future": the positions actually reached at t+1..t+10
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
+    contrast: str = ""  # a second policy (a name in POLICIES, e.g. expert_ego) that plans from every recorded
+    # state beside `policy`; each frame stores contrast_gap, the mean distance between the two plans [m] (0 when
+    # ""). With expert_ego it marks the states where what only the RSU shows changes the expert's plan.
     driver: str = ""  # DAgger: a planner checkpoint that drives while `policy` labels ("" = `policy` drives)
     driver_mix: float = 0.3  # DAgger: probability that a vehicle's segment (perturb.segment) is driven by `policy`
     driver_ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # DAgger: the
@@ -129,6 +132,11 @@ class CollectConfig:
         check_range("comm_range", self.comm_range, 0.0)
         check_choice("policy", self.policy, list(POLICIES))
         check_choice("labels", self.labels, list(LABELS))
+        if self.contrast:
+            check_choice("contrast", self.contrast, list(POLICIES))
+            if self.labels != "plan":
+                raise ConfigError(f"contrast={self.contrast!r} needs labels=plan: the gap is between two plans "
+                                  "from the same state")
         check_range("driver_mix", self.driver_mix, 0.0, 1.0)
         check_range("workers", self.workers, 1, 64)
         if self.driver:
@@ -324,6 +332,11 @@ def plan_labels(plans: dict[int, np.ndarray], length: int) -> tuple[np.ndarray, 
     return waypoints, valid
 
 
+def plan_gap(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean L2 distance [m] between two plans (T_f, 2) of the same frame, waypoint by waypoint."""
+    return float(np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64), axis=-1).mean())
+
+
 @dataclass
 class EpisodeRecord:
     """One rolled-out episode, ready to write: ``frames`` rows sorted by (vehicle, step)."""
@@ -362,12 +375,20 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         learner.reset(env)
     mixer = DriverMix(cfg.driver_mix, cfg.perturb.segment, spec.perturb_seed + 1) if learner is not None else None
     plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
+    contrast = POLICIES[cfg.contrast]() if cfg.contrast else None
+    if contrast is not None:
+        contrast.reset(env)
+    gaps: dict[str, dict[int, float]] = {a: {} for a in env.vehicle_agents}
     record(obs)
     while env.agents:
         actions = policy.act(env, obs)
         for a, wp in actions.items():
             if a in env.vehicles:
                 plans[a][env.step_count] = np.asarray(wp, np.float32).copy()  # the label of the frame just recorded
+        if contrast is not None:  # the same state, before anything moves
+            for a, wp in contrast.act(env, obs).items():
+                if a in plans and env.step_count in plans[a]:
+                    gaps[a][env.step_count] = plan_gap(plans[a][env.step_count], wp)
         driven = perturber(env.step_count, {a: w for a, w in actions.items() if a in env.vehicles})
         if mixer is not None:  # the learner plans only for the vehicles it drives this step
             learning = mixer.learner_agents(env.step_count, driven)
@@ -395,6 +416,11 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         parts["waypoints"].append(wps)
         parts["waypoints_valid"].append(valid)
         parts["curvature"].append(curv)
+        gap = np.zeros(n, np.float32)
+        for t, g in gaps[a].items():
+            if t < n:
+                gap[t] = g
+        parts["contrast_gap"].append(gap)
         sc = env.vehicles[a].score
         for key, value in (("status", STATUS[sc.status]), ("ds", sc.ds), ("rc", sc.rc),
                            ("is", sc.infraction_score), ("offset", offset), ("length", n)):
@@ -482,12 +508,15 @@ def _schema(labels: str) -> dict:
                    "rsu_valid": ["uint8", [1]], "rsu_age": ["float32", [1]], "target": ["float32", [2]],
                    "command": ["uint8", [len(S.COMMANDS)]], "speed": ["float32", [1]], "pose": ["float64", [3]],
                    "vehicle": ["int8", []], "step": ["int16", []], "waypoints": ["float32", [F, 2]],
-                   "waypoints_valid": ["bool", [F]], "curvature": ["float32", [len(CURVATURE_FEATURES)]]},
+                   "waypoints_valid": ["bool", [F]], "curvature": ["float32", [len(CURVATURE_FEATURES)]],
+                   "contrast_gap": ["float32", []]},
         "routes": {"status": ["uint8", []], "ds": ["float32", []], "rc": ["float32", []], "is": ["float32", []],
                    "offset": ["int64", []], "length": ["int64", []]},
         "history": T, "future": F, "policy_dt": S.POLICY_DT,
         "curvature_features": list(CURVATURE_FEATURES), "min_arc": MIN_ARC,
         "labels": labels_doc,
+        "contrast_gap": "mean L2 [m] between the label plan and the contrast policy's plan from the same state "
+                        "(0: no contrast policy, or a frame without a plan)",
     }
 
 

@@ -40,6 +40,9 @@ waypoints           float32    [10, 2]     label (``labels: plan``, the default)
 waypoints_valid     bool       [10]        False where there is no label (plan: the terminal frame;
                                            future: t+k past the vehicle's last step)
 curvature           float32    [4]         ``CURVATURE_FEATURES`` of that future path (K-means input)
+contrast_gap        float32    []          [m] mean distance between the label plan and the plan of the
+                                           collect config's ``contrast`` policy from the same state (0 without
+                                           one, and in datasets written before the field: read as zeros)
 ==================  =========  ==========  =========================================================
 
 ``routes``: ``status`` uint8 (``d2p_rl.envs.scoring.STATUS`` code of how the route ended), ``ds``, ``rc``,
@@ -90,7 +93,8 @@ MAX_VEHICLES = 4  # route_id = episode * MAX_VEHICLES + vehicle (EnvConfig allow
 CURVATURE_FEATURES = ("kappa_near", "kappa_far", "yaw_change", "length")
 MIN_ARC = 1.0  # [m] floor of the arc length in kappa: a standing vehicle has curvature ~0, not noise / 0
 FLOAT_KEYS = ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed")
-LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature")
+LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", "contrast_gap")
+OPTIONAL_KEYS = ("contrast_gap",)  # frame keys added after FORMAT_VERSION 1: zeros where a dataset lacks them
 
 
 def episode_dir(root: Path, index: int) -> Path:
@@ -257,7 +261,11 @@ class ExpertDataset(Dataset):
         frames = self._tds.get(k)
         if frames is None:
             td = TensorDict.load_memmap(self.episode_paths[k])["frames"]
-            frames = self._tds[k] = {key: value.as_subclass(torch.Tensor) for key, value in td.items()}
+            frames = {key: value.as_subclass(torch.Tensor) for key, value in td.items()}
+            for key in OPTIONAL_KEYS:
+                if key not in frames:
+                    frames[key] = torch.zeros(len(frames["step"]), dtype=torch.float32)
+            self._tds[k] = frames
         return frames
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:

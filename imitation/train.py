@@ -78,6 +78,11 @@ class LossConfig:
     # per-scenario L1 weights of the samples, by scenario name (others 1): rare scenes get more of the gradient
     # without more steps; the loss stays a weighted mean (ghost_pedestrian x3 drove worse: README, session 9)
     scenario_weights: dict[str, float] = field(default_factory=dict)
+    # L1 weight of the samples where the RSU matters: their contrast_gap (the expert's plan vs the contrast
+    # policy's, e.g. expert_ego: `collect` contrast) is >= contrast_threshold and the RSU message is valid
+    # (after rsu_dropout). 1 = off; other values need data collected with a contrast policy.
+    contrast_weight: float = 1.0
+    contrast_threshold: float = 0.5  # [m]
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
     lambda_moe: float = 0.01  # weight of the Switch load-balance loss
@@ -92,6 +97,8 @@ class LossConfig:
         check_range("loss.lambda_moe", self.lambda_moe, 0.0)
         for name, w in self.scenario_weights.items():
             check_range(f"loss.scenario_weights.{name}", w, 0.0)
+        check_range("loss.contrast_weight", self.contrast_weight, 0.0)
+        check_range("loss.contrast_threshold", self.contrast_threshold, 0.0)
 
 
 @dataclass
@@ -361,6 +368,10 @@ class Objective(nn.Module):
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
         sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
+        if cfg.contrast_weight != 1.0:
+            critical = (batch["contrast_gap"] >= cfg.contrast_threshold) & (obs["rsu_valid"][:, 0] > 0)  # (B,)
+            w = torch.where(critical, cfg.contrast_weight, 1.0).to(batch["waypoints"].dtype)  # (B,)
+            sample_w = w if sample_w is None else sample_w * w
         l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
         zero = l1.new_zeros(())
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
@@ -548,6 +559,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     if len(dataset) == 0:
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
+    if cfg.loss.contrast_weight != 1.0:
+        without = [str(r) for r, d in zip(roots, parts) if not d.manifest.get("config", {}).get("contrast")]
+        if len(without) == len(roots):
+            raise ConfigError(f"loss.contrast_weight={cfg.loss.contrast_weight} needs data collected with a "
+                              f"contrast policy (collect contrast=expert_ego); {', '.join(without)} has none "
+                              "(set loss.contrast_weight=1 or collect with contrast)")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
     if cfg.in_memory:

@@ -342,3 +342,54 @@ def test_perturbation_needs_plan_labels():
         small_config(labels="future", perturb={"prob": 0.5})
     with pytest.raises(ValueError, match="labels"):
         small_config(labels="actual")
+
+
+def test_contrast_gap_is_the_distance_between_the_two_plans_from_each_state(tmp_path):
+    """contrast=expert_ego: every labelled frame stores the mean L2 between the expert's plan and the ego-view
+    expert's plan from the same state; the contrast never drives (the data equal a run without it)."""
+    cfg = small_config(labels="plan", contrast="expert_ego", scenarios=["ghost_pedestrian"],
+                       env={"n_vehicles": 2, "duration": 8.0})
+    collect(cfg, out=tmp_path / "with")
+    collect(dataclasses.replace(cfg, contrast=""), out=tmp_path / "without")
+    a, b = episode_tensors(tmp_path / "with")[0], episode_tensors(tmp_path / "without")[0]
+    for key in a.keys(True, True):
+        if key != ("frames", "contrast_gap"):
+            assert torch.equal(a[key], b[key]), key
+    assert not b["frames", "contrast_gap"].any()
+    # recompute the gap of every frame by replaying the episode with both policies
+    spec = episode_spec(cfg, 0)
+    env = V2XParallelEnv(spec.env, spec.channel)
+    expert, ego_view = POLICIES["expert"](), POLICIES["expert_ego"]()
+    obs, _ = env.reset(seed=spec.env_seed)
+    expert.reset(env)
+    ego_view.reset(env)
+    want: dict = {}
+    while env.agents:
+        plans, other = expert.act(env, obs), ego_view.act(env, obs)
+        for agent, wp in plans.items():
+            want[(int(agent.split("_")[1]), env.step_count)] = np.linalg.norm(wp - other[agent], axis=-1).mean()
+        obs, _, _, _, _ = env.step(plans)
+    frames = a["frames"]
+    got = {(int(v), int(t)): float(g) for v, t, g in zip(frames["vehicle"], frames["step"], frames["contrast_gap"])}
+    for key, gap in got.items():
+        assert gap == pytest.approx(want.get(key, 0.0), abs=1e-5), key  # the terminal frame (no plan): 0
+    assert max(got.values()) > 0.5  # the hidden pedestrian changes the expert's plan somewhere
+
+
+def test_contrast_needs_plan_labels_and_a_known_policy():
+    with pytest.raises(ConfigError, match="contrast.*labels=plan"):
+        small_config(labels="future", contrast="expert_ego")
+    with pytest.raises(ConfigError, match="contrast"):
+        small_config(labels="plan", contrast="telepathy")
+
+
+def test_a_dataset_without_contrast_gap_reads_it_as_zeros(tmp_path):
+    collect(small_config(), out=tmp_path)
+    path = episode_dir(tmp_path, 0) / EPISODE_DATA
+    td = TensorDict.load_memmap(path).clone()
+    del td["frames", "contrast_gap"]  # as written before the field existed
+    shutil.rmtree(path)
+    td.memmap_(path)
+    ds = ExpertDataset(tmp_path)
+    assert torch.equal(ds[0]["contrast_gap"], torch.tensor(0.0))
+    assert not ds.load_into_memory().batch(np.arange(len(ds)))["contrast_gap"].any()

@@ -142,6 +142,29 @@ def test_scenario_weights_weight_the_l1_of_that_scenario_only(data):
         merge_config(ImitateConfig, overrides=["loss.scenario_weights.ghost_pedestrian=-1"])
 
 
+def test_contrast_weight_weights_the_samples_where_the_rsu_matters_and_is_valid(data, tmp_path):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["contrast_gap"] = torch.tensor([0.0, 2.0, 0.49, 0.5, 3.0, 1.0])
+    batch["rsu_valid"] = torch.tensor([[1.0], [1.0], [1.0], [1.0], [0.0], [1.0]])  # sample 4: no RSU message
+    drop = torch.tensor([False, False, False, False, False, True])  # sample 5: its RSU dropped in training
+    planner = build_planner(load_planner_config("tiny")).eval()
+    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    loss = replace(ImitateConfig().loss, contrast_weight=4.0, contrast_threshold=0.5)
+    with torch.no_grad():
+        _, parts, out = Objective(planner, loss, *args)(batch, 0.0, drop)
+        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0, drop)
+    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
+    w = torch.tensor([1.0, 4.0, 1.0, 4.0, 1.0, 1.0])
+    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(plain["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="loss.contrast_weight"):
+        merge_config(ImitateConfig, overrides=["loss.contrast_weight=-1"])
+    # the smoke data has no contrast policy: a weight other than 1 would weight nothing, so it is refused
+    with pytest.raises(ConfigError, match=r"loss.contrast_weight=4.0 needs data collected with a contrast"):
+        imitate(_cfg(max_steps=1, loss={"contrast_weight": 4.0}), out=tmp_path, data=data)
+
+
 def test_rsu_dropout_mask_is_seeded_per_step():
     m = rsu_dropout_mask(20000, 0.2, seed=0, step=5)
     assert m.dtype == bool and abs(m.mean() - 0.2) < 0.01

@@ -389,10 +389,13 @@ class Objective(nn.Module):
 @torch.no_grad()
 def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], batch_size: int,
              device: torch.device, max_batches: int = 0, n_experts: int = 6,
-             centres: torch.Tensor | None = None, scale: torch.Tensor | None = None) -> dict[str, Any]:
-    """ADE / FDE [m] overall and per scenario, router statistics and the maneuver x expert counts."""
+             centres: torch.Tensor | None = None, scale: torch.Tensor | None = None,
+             critical_threshold: float | None = None) -> dict[str, Any]:
+    """ADE / FDE [m] overall and per scenario, router statistics and the maneuver x expert counts; with
+    ``critical_threshold`` (data collected with a contrast policy) also the ADE of the RSU-critical samples
+    (``contrast_gap >= critical_threshold``, RSU message valid), ``val/ade/rsu_critical``."""
     planner.eval()
-    ade_all, fde_all, scen_all = [], [], []
+    ade_all, fde_all, scen_all, crit_all = [], [], [], []
     idx_by_tok: dict[str, list[torch.Tensor]] = {}
     logit_by_tok: dict[str, list[torch.Tensor]] = {}
     labels_all = []
@@ -407,6 +410,8 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         ade_all.append(ade.cpu())
         fde_all.append(torch.where(full, fde, torch.full_like(fde, float("nan"))).cpu())
         scen_all.append(batch["scenario"].cpu())
+        if critical_threshold is not None:
+            crit_all.append(((batch["contrast_gap"] >= critical_threshold) & (batch["rsu_valid"][:, 0] > 0)).cpu())
         for name, ix in out.expert_indices.items():
             idx_by_tok.setdefault(name, []).append(ix.cpu())
             logit_by_tok.setdefault(name, []).append(out.router_logits[name].cpu())
@@ -421,6 +426,11 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         m = scen == s
         result[f"val/ade/{names[s]}"] = float(ade[m].mean())
         result[f"val/fde/{names[s]}"] = float(torch.nanmean(fde[m]))
+    if crit_all:
+        crit = torch.cat(crit_all)
+        result["val/rsu_critical_samples"] = int(crit.sum())
+        if crit.any():
+            result["val/ade/rsu_critical"] = float(ade[crit].mean())
     idx = {k: torch.cat(v) for k, v in idx_by_tok.items()}
     logits = {k: torch.cat(v) for k, v in logit_by_tok.items()}
     result.update({k.replace("moe/", "val_moe/"): v for k, v in router_stats(idx, logits).items()})
@@ -710,8 +720,9 @@ def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, c
                             ddp: Dist) -> dict:
     if not val_idx or not ddp.main:
         return {}
+    contrast = any(d.manifest.get("config", {}).get("contrast") for d in getattr(dataset, "datasets", [dataset]))
     res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
-                   centres.to(device), scale.to(device))
+                   centres.to(device), scale.to(device), cfg.loss.contrast_threshold if contrast else None)
     log.log(step, {k: v for k, v in res.items() if k != "activation"})
     tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m")
     return {**res, "step": step}

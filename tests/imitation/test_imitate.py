@@ -15,7 +15,7 @@ from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_stric
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.imitation.collect import CollectConfig, collect
 from d2p_rl.imitation.dataset import ExpertDataset, collate
-from d2p_rl.imitation.losses import fit_maneuver_clusters
+from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters
 from d2p_rl.imitation.train import (
     ImitateConfig,
     Objective,
@@ -24,6 +24,7 @@ from d2p_rl.imitation.train import (
     resolve_precision,
     rsu_dropout_mask,
     scenario_weight_table,
+    validate,
 )
 from d2p_rl.model import build_planner, load_planner_config
 
@@ -163,6 +164,23 @@ def test_contrast_weight_weights_the_samples_where_the_rsu_matters_and_is_valid(
     # the smoke data has no contrast policy: a weight other than 1 would weight nothing, so it is refused
     with pytest.raises(ConfigError, match=r"loss.contrast_weight=4.0 needs data collected with a contrast"):
         imitate(_cfg(max_steps=1, loss={"contrast_weight": 4.0}), out=tmp_path, data=data)
+
+
+def test_validation_reports_the_ade_of_the_rsu_critical_samples(data):
+    ds = ExpertDataset(data, min_future=10).load_into_memory()
+    gap = ds._mem["contrast_gap"]
+    gap.copy_(torch.arange(len(gap)) % 3 == 0)  # every third frame "critical" (gap 1 m), as a contrast would mark
+    idx = list(range(len(ds)))
+    planner = build_planner(load_planner_config("tiny")).eval()
+    res = validate(planner, ds, idx, 16, torch.device("cpu"), critical_threshold=0.5)
+    batch = ds.batch(idx)
+    with torch.no_grad():
+        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+    ade, _ = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
+    crit = (batch["contrast_gap"] >= 0.5) & (batch["rsu_valid"][:, 0] > 0)
+    assert 0 < int(crit.sum()) < len(idx) and res["val/rsu_critical_samples"] == int(crit.sum())
+    assert res["val/ade/rsu_critical"] == pytest.approx(float(ade[crit].mean()), rel=1e-5)
+    assert "val/ade/rsu_critical" not in validate(planner, ds, idx, 16, torch.device("cpu"))  # no contrast data
 
 
 def test_rsu_dropout_mask_is_seeded_per_step():

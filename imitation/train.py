@@ -570,7 +570,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
     if cfg.loss.contrast_weight != 1.0:
-        without = [str(r) for r, d in zip(roots, parts) if not d.manifest.get("config", {}).get("contrast")]
+        without = [str(r) for r, d in zip(roots, parts) if not has_contrast(d)]
         if len(without) == len(roots):
             raise ConfigError(f"loss.contrast_weight={cfg.loss.contrast_weight} needs data collected with a "
                               f"contrast policy (collect contrast=expert_ego); {', '.join(without)} has none "
@@ -716,11 +716,16 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     return summary
 
 
+def has_contrast(dataset: ExpertDataset) -> bool:
+    """Whether ``dataset`` was collected with a contrast policy (its ``contrast_gap`` is not all zeros by design)."""
+    return bool(dataset.manifest.get("config", {}).get("contrast"))
+
+
 def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step, log,
                             ddp: Dist) -> dict:
     if not val_idx or not ddp.main:
         return {}
-    contrast = any(d.manifest.get("config", {}).get("contrast") for d in getattr(dataset, "datasets", [dataset]))
+    contrast = any(has_contrast(d) for d in getattr(dataset, "datasets", [dataset]))
     res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
                    centres.to(device), scale.to(device), cfg.loss.contrast_threshold if contrast else None)
     log.log(step, {k: v for k, v in res.items() if k != "activation"})

@@ -332,11 +332,6 @@ def plan_labels(plans: dict[int, np.ndarray], length: int) -> tuple[np.ndarray, 
     return waypoints, valid
 
 
-def plan_gap(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean L2 distance [m] between two plans (T_f, 2) of the same frame, waypoint by waypoint."""
-    return float(np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64), axis=-1).mean())
-
-
 @dataclass
 class EpisodeRecord:
     """One rolled-out episode, ready to write: ``frames`` rows sorted by (vehicle, step)."""
@@ -378,17 +373,17 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
     contrast = POLICIES[cfg.contrast]() if cfg.contrast else None
     if contrast is not None:
         contrast.reset(env)
-    gaps: dict[str, dict[int, float]] = {a: {} for a in env.vehicle_agents}
+    contrast_plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     record(obs)
     while env.agents:
         actions = policy.act(env, obs)
         for a, wp in actions.items():
             if a in env.vehicles:
                 plans[a][env.step_count] = np.asarray(wp, np.float32).copy()  # the label of the frame just recorded
-        if contrast is not None:  # the same state, before anything moves
+        if contrast is not None:  # the same state, before anything moves; it never drives
             for a, wp in contrast.act(env, obs).items():
-                if a in plans and env.step_count in plans[a]:
-                    gaps[a][env.step_count] = plan_gap(plans[a][env.step_count], wp)
+                if a in env.vehicles:
+                    contrast_plans[a][env.step_count] = np.asarray(wp, np.float32).copy()
         driven = perturber(env.step_count, {a: w for a, w in actions.items() if a in env.vehicles})
         if mixer is not None:  # the learner plans only for the vehicles it drives this step
             learning = mixer.learner_agents(env.step_count, driven)
@@ -416,11 +411,10 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         parts["waypoints"].append(wps)
         parts["waypoints_valid"].append(valid)
         parts["curvature"].append(curv)
-        gap = np.zeros(n, np.float32)
-        for t, g in gaps[a].items():
-            if t < n:
-                gap[t] = g
-        parts["contrast_gap"].append(gap)
+        other, other_valid = plan_labels(contrast_plans[a], n)  # all invalid without a contrast policy
+        both = valid[:, 0] & other_valid[:, 0]  # (L,) frames with both plans
+        dist = np.linalg.norm(wps.astype(np.float64) - other.astype(np.float64), axis=-1).mean(-1)  # (L,) [m]
+        parts["contrast_gap"].append(np.where(both, dist, 0.0).astype(np.float32))
         sc = env.vehicles[a].score
         for key, value in (("status", STATUS[sc.status]), ("ds", sc.ds), ("rc", sc.rc),
                            ("is", sc.infraction_score), ("offset", offset), ("length", n)):

@@ -49,6 +49,12 @@ def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | N
     return (err * weight).sum() / weight.sum().clamp_min(1e-6) / 2.0
 
 
+def rsu_critical(contrast_gap: torch.Tensor, rsu_valid: torch.Tensor, threshold: float) -> torch.Tensor:
+    """(B,) bool: the samples where the RSU matters, i.e. the contrast policy's plan is at least ``threshold``
+    [m] from the label (``contrast_gap`` (B,)) and the RSU message is valid (``rsu_valid`` (B, 1))."""
+    return (contrast_gap >= threshold) & (rsu_valid[:, 0] > 0)
+
+
 def balance_loss(logits: torch.Tensor, top_k: int) -> torch.Tensor:
     """Switch-style load balance over the tokens of ``logits`` (..., E)."""
     E = logits.shape[-1]

@@ -49,6 +49,7 @@ from d2p_rl.imitation.losses import (
     lambda_router,
     router_stats,
     router_supervision,
+    rsu_critical,
     waypoint_l1,
 )
 from d2p_rl.model import build_planner
@@ -369,7 +370,7 @@ class Objective(nn.Module):
             out = self.planner(obs)
         sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
         if cfg.contrast_weight != 1.0:
-            critical = (batch["contrast_gap"] >= cfg.contrast_threshold) & (obs["rsu_valid"][:, 0] > 0)  # (B,)
+            critical = rsu_critical(batch["contrast_gap"], obs["rsu_valid"], cfg.contrast_threshold)  # (B,)
             w = torch.where(critical, cfg.contrast_weight, 1.0).to(batch["waypoints"].dtype)  # (B,)
             sample_w = w if sample_w is None else sample_w * w
         l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
@@ -411,7 +412,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         fde_all.append(torch.where(full, fde, torch.full_like(fde, float("nan"))).cpu())
         scen_all.append(batch["scenario"].cpu())
         if critical_threshold is not None:
-            crit_all.append(((batch["contrast_gap"] >= critical_threshold) & (batch["rsu_valid"][:, 0] > 0)).cpu())
+            crit_all.append(rsu_critical(batch["contrast_gap"], batch["rsu_valid"], critical_threshold).cpu())
         for name, ix in out.expert_indices.items():
             idx_by_tok.setdefault(name, []).append(ix.cpu())
             logit_by_tok.setdefault(name, []).append(out.router_logits[name].cpu())
@@ -569,12 +570,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     if len(dataset) == 0:
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
-    if cfg.loss.contrast_weight != 1.0:
-        without = [str(r) for r, d in zip(roots, parts) if not has_contrast(d)]
-        if len(without) == len(roots):
-            raise ConfigError(f"loss.contrast_weight={cfg.loss.contrast_weight} needs data collected with a "
-                              f"contrast policy (collect contrast=expert_ego); {', '.join(without)} has none "
-                              "(set loss.contrast_weight=1 or collect with contrast)")
+    contrast = any(bool(d.manifest.get("config", {}).get("contrast")) for d in parts)  # collect contrast=...
+    if cfg.loss.contrast_weight != 1.0 and not contrast:
+        raise ConfigError(f"loss.contrast_weight={cfg.loss.contrast_weight} needs data collected with a "
+                          f"contrast policy (collect contrast=expert_ego); {', '.join(str(r) for r in roots)} has "
+                          "none (set loss.contrast_weight=1 or collect with contrast)")
+    critical_threshold = cfg.loss.contrast_threshold if contrast else None  # val/ade/rsu_critical when not None
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
     if cfg.in_memory:
@@ -690,7 +691,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 epoch += 1  # the epoch is complete
             if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
                 last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
-                                                   scale, step, log, ddp)
+                                                   scale, step, log, ddp, critical_threshold)
                 if last_val and last_val["val/ade"] < best_ade:
                     best_ade = last_val["val/ade"]
                     save("best.pt")
@@ -716,18 +717,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     return summary
 
 
-def has_contrast(dataset: ExpertDataset) -> bool:
-    """Whether ``dataset`` was collected with a contrast policy (its ``contrast_gap`` is not all zeros by design)."""
-    return bool(dataset.manifest.get("config", {}).get("contrast"))
-
-
 def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step, log,
-                            ddp: Dist) -> dict:
+                            ddp: Dist, critical_threshold: float | None = None) -> dict:
     if not val_idx or not ddp.main:
         return {}
-    contrast = any(has_contrast(d) for d in getattr(dataset, "datasets", [dataset]))
     res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
-                   centres.to(device), scale.to(device), cfg.loss.contrast_threshold if contrast else None)
+                   centres.to(device), scale.to(device), critical_threshold)
     log.log(step, {k: v for k, v in res.items() if k != "activation"})
     tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m")
     return {**res, "step": step}

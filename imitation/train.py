@@ -23,6 +23,7 @@ import os
 import time
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -40,6 +41,7 @@ from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_stric
 from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
+from d2p_rl.imitation.ema import WeightAverage
 from d2p_rl.imitation.ensemble import EnsembleConfig
 from d2p_rl.imitation.losses import (
     ade_fde,
@@ -158,6 +160,9 @@ class ImitateConfig:
     precision: str = "fp32"  # "fp32", "bf16" (autocast of the training forward; the planning head stays fp32) or
     # "auto": bf16 where the hardware has it natively (CUDA bf16, CPU AVX512-BF16 / AMX), else fp32
     rsu_dropout: float = 0.0  # probability that a training sample loses its whole RSU stream (rsu_valid := 0)
+    # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
+    # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)
+    ema: float = 0.0
     device: str = "auto"  # "auto", "cpu" or "cuda"
     threads: int = 0  # torch intra-op threads (0 = torch's default)
     log_every: int = 10  # [steps] metrics rows
@@ -179,6 +184,7 @@ class ImitateConfig:
         check_range("num_workers", self.num_workers, 0)
         check_choice("precision", self.precision, ["fp32", "bf16", "auto"])
         check_range("rsu_dropout", self.rsu_dropout, 0.0, 1.0)
+        check_range("ema", self.ema, 0.0, 0.9999)
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
 
@@ -471,11 +477,17 @@ def _rng_state() -> dict:
 
 def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig, opt, sched, step: int,
                      epoch: int, stage: int, best_ade: float, centres: torch.Tensor, scale: torch.Tensor,
-                     scenario_names: list[str]) -> dict:
-    return {"model": planner.state_dict(), "model_config": to_dict(mcfg), "config": to_dict(cfg),
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
-            "stage": stage, "best_ade": best_ade, "kmeans_centres": centres.cpu(), "kmeans_scale": scale.cpu(),
-            "scenario_names": scenario_names, "rng": _rng_state()}
+                     scenario_names: list[str], ema: WeightAverage | None = None, averaged: bool = False) -> dict:
+    """The checkpoint payload. With a weight average ``ema`` it is stored as ``ema``; ``averaged`` puts it in
+    ``model`` too (``best.pt``: what drives), otherwise ``model`` holds the live weights (``last.pt``: resumable)."""
+    model = ema.module_state(planner) if ema is not None and averaged else planner.state_dict()
+    payload = {"model": model, "model_config": to_dict(mcfg), "config": to_dict(cfg),
+               "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
+               "stage": stage, "best_ade": best_ade, "kmeans_centres": centres.cpu(), "kmeans_scale": scale.cpu(),
+               "scenario_names": scenario_names, "rng": _rng_state(), "averaged": averaged}
+    if ema is not None:
+        payload["ema"] = ema.state_dict()
+    return payload
 
 
 def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None = None,
@@ -628,6 +640,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         steps = (cfg.epochs if stage_ == 1 else cfg.stage2.epochs) * batches_per_epoch
         return make_optimizer(list(planner.parameters()), cfg.optim, lr, steps)
 
+    ema = WeightAverage(planner, cfg.ema) if cfg.ema > 0 else None
+    if ema is not None and ckpt is not None:
+        if "ema" not in ckpt:
+            raise CheckpointError(f"--resume {out}: ema={cfg.ema} but last.pt holds no weight average (the run "
+                                  "was started without ema)")
+        ema.load_state_dict(ckpt["ema"])
     stage = stage_of(start_epoch) if ckpt is not None else 1
     opt, sched = optimizer_for(stage)
     if ckpt is not None:
@@ -647,7 +665,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     def save(name: str) -> None:
         if ddp.main:
             save_checkpoint(out / name, build_checkpoint(planner, mcfg, cfg, opt, sched, step, epoch, stage, best_ade,
-                                                         centres, scale, dataset.scenario_names))
+                                                         centres, scale, dataset.scenario_names, ema,
+                                                         averaged=name == "best.pt"))
 
     bar = tqdm(total=total_steps, initial=start_step, desc="imitate", unit="step", disable=not ddp.main)
     last_val: dict[str, Any] = {}
@@ -673,6 +692,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                              if cfg.optim.grad_clip > 0 else torch.tensor(0.0))
                 opt.step()
                 sched.step()
+                if ema is not None:
+                    ema.update(planner, step)
                 step += 1
                 samples_seen += len(b)
                 sps = samples_seen / max(time.perf_counter() - t_start, 1e-9)
@@ -690,8 +711,9 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             if step - epoch * batches_per_epoch >= batches_per_epoch:
                 epoch += 1  # the epoch is complete
             if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
-                last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
-                                                   scale, step, log, ddp, critical_threshold)
+                with ema.applied(planner) if ema is not None else nullcontext():  # the average is what drives
+                    last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
+                                                       scale, step, log, ddp, critical_threshold)
                 if last_val and last_val["val/ade"] < best_ade:
                     best_ade = last_val["val/ade"]
                     save("best.pt")

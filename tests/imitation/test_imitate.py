@@ -13,7 +13,6 @@ import torch.multiprocessing as tmp
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
-from d2p_rl.imitation.collect import CollectConfig, collect
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters
 from d2p_rl.imitation.train import (
@@ -27,13 +26,6 @@ from d2p_rl.imitation.train import (
     validate,
 )
 from d2p_rl.model import build_planner, load_planner_config
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data")
-    collect(load_config(CollectConfig, "collect", "smoke"), out=root)
-    return root
 
 
 def _cfg(**kw):

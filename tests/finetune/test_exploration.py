@@ -15,6 +15,7 @@ from d2p_rl.model import build_planner, load_planner_config
 
 @pytest.fixture(scope="module")
 def held_rollout():
+    torch.manual_seed(0)  # the planner's init decides how the vehicles drive (and whether an episode ends early)
     cfg = load_planner_config("tiny")
     planner = build_planner(cfg).eval()
     factory = EnvFactory({"n_vehicles": 2, "duration": 3.0, "scenario": "occluded_crossing"}, {}, to_dict(cfg),
@@ -33,7 +34,15 @@ def test_noise_is_held_for_noise_hold_steps_then_redrawn(held_rollout):
     noise = batch.get(("vehicle", "noise"))  # (T, n_vehicles, T_f, 2)
     assert noise.shape == (9, 2, 10, 2)
     changed = [bool((noise[t + 1] != noise[t]).any()) for t in range(8)]
-    assert changed == [False, False, True, False, False, True, False, False]
+    # redrawn every noise_hold = 3 steps, and at the reset after an episode ends (the count restarts there)
+    done = batch.get(("next", "done")).flatten().tolist()
+    expected, age = [], 0
+    for t in range(8):
+        age = 0 if done[t] else age + 1
+        expected.append(done[t] or age == 3)
+        age %= 3
+    assert changed == expected
+    assert sum(expected) >= 2 and not all(done[:8])  # the hold itself is exercised, not only resets
     assert not torch.equal(noise[0, 0], noise[0, 1])  # vehicles explore independently
 
 

@@ -42,7 +42,7 @@ def test_noise_is_held_for_noise_hold_steps_then_redrawn(held_rollout):
         expected.append(done[t] or age == 3)
         age %= 3
     assert changed == expected
-    assert sum(expected) >= 2 and not all(done[:8])  # the hold itself is exercised, not only resets
+    assert any(e and not d for e, d in zip(expected, done))  # the hold itself is exercised, not only resets
     assert not torch.equal(noise[0, 0], noise[0, 1])  # vehicles explore independently
 
 

@@ -25,44 +25,43 @@ def ema_decay(step: int, decay: float) -> float:
 
 
 class WeightAverage:
-    """The average of ``module``'s named parameters (frozen ones included: they simply stay put)."""
+    """The average of ``module``'s named parameters (frozen ones included: they simply stay put). It is bound to
+    the module it was built from: the parameter list is taken once, not on every update."""
 
     def __init__(self, module: nn.Module, decay: float) -> None:
-        self.decay = decay
-        self.names = [n for n, _ in module.named_parameters()]
-        self.avg = [p.detach().clone() for _, p in module.named_parameters()]
+        self.module, self.decay = module, decay
+        self.params = dict(module.named_parameters())  # the live tensors, updated in place by the optimiser
+        self.avg = {n: p.detach().clone() for n, p in self.params.items()}
 
     @torch.no_grad()
-    def update(self, module: nn.Module, step: int) -> None:
-        """One step of the average towards ``module``'s current weights (call after ``optimizer.step()``)."""
-        live = [p.detach() for p in module.parameters()]
-        torch._foreach_lerp_(self.avg, live, 1.0 - ema_decay(step, self.decay))
+    def update(self, step: int) -> None:
+        """One step of the average towards the current weights (call after ``optimizer.step()``)."""
+        torch._foreach_lerp_(list(self.avg.values()), list(self.params.values()), 1.0 - ema_decay(step, self.decay))
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The averaged parameters by name (the ``ema`` entry of a checkpoint)."""
-        return {n: a.clone() for n, a in zip(self.names, self.avg)}
+        return {n: a.clone() for n, a in self.avg.items()}
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        missing = sorted(set(self.names) - set(state))
+        missing = sorted(set(self.avg) - set(state))
         if missing:
             raise KeyError(f"weight average lacks {len(missing)} parameters: {', '.join(missing[:5])}")
         with torch.no_grad():
-            for n, a in zip(self.names, self.avg):
+            for n, a in self.avg.items():
                 a.copy_(state[n])
 
-    def module_state(self, module: nn.Module) -> dict[str, torch.Tensor]:
-        """``module.state_dict()`` with the averaged parameters in place of the live ones."""
-        return {**module.state_dict(), **self.state_dict()}
+    def module_state(self) -> dict[str, torch.Tensor]:
+        """The module's ``state_dict()`` with the averaged parameters in place of the live ones."""
+        return {**self.module.state_dict(), **self.state_dict()}
 
     @contextmanager
-    def applied(self, module: nn.Module) -> Iterator[nn.Module]:
-        """``module`` with the averaged weights for the duration of the block (validation), then its own again."""
-        params = list(module.parameters())
-        live = [p.detach().clone() for p in params]
+    def applied(self) -> Iterator[nn.Module]:
+        """The module with the averaged weights for the duration of the block (validation), then its own again."""
+        live = [p.detach().clone() for p in self.params.values()]
         with torch.no_grad():
-            torch._foreach_copy_([p.data for p in params], self.avg)
+            torch._foreach_copy_(list(self.params.values()), list(self.avg.values()))
         try:
-            yield module
+            yield self.module
         finally:
             with torch.no_grad():
-                torch._foreach_copy_([p.data for p in params], live)
+                torch._foreach_copy_(list(self.params.values()), live)

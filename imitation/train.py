@@ -480,7 +480,7 @@ def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig
                      scenario_names: list[str], ema: WeightAverage | None = None, averaged: bool = False) -> dict:
     """The checkpoint payload. With a weight average ``ema`` it is stored as ``ema``; ``averaged`` puts it in
     ``model`` too (``best.pt``: what drives), otherwise ``model`` holds the live weights (``last.pt``: resumable)."""
-    model = ema.module_state(planner) if ema is not None and averaged else planner.state_dict()
+    model = ema.module_state() if ema is not None and averaged else planner.state_dict()
     payload = {"model": model, "model_config": to_dict(mcfg), "config": to_dict(cfg),
                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
                "stage": stage, "best_ade": best_ade, "kmeans_centres": centres.cpu(), "kmeans_scale": scale.cpu(),
@@ -693,7 +693,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 opt.step()
                 sched.step()
                 if ema is not None:
-                    ema.update(planner, step)
+                    ema.update(step)
                 step += 1
                 samples_seen += len(b)
                 sps = samples_seen / max(time.perf_counter() - t_start, 1e-9)
@@ -711,7 +711,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             if step - epoch * batches_per_epoch >= batches_per_epoch:
                 epoch += 1  # the epoch is complete
             if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
-                with ema.applied(planner) if ema is not None else nullcontext():  # the average is what drives
+                with ema.applied() if ema is not None else nullcontext():  # the average is what drives
                     last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
                                                        scale, step, log, ddp, critical_threshold)
                 if last_val and last_val["val/ade"] < best_ade:

@@ -36,7 +36,7 @@ def test_update_is_the_moving_average_of_the_weights():
         with torch.no_grad():
             for p in net.parameters():
                 p.add_(torch.randn_like(p))
-        avg.update(net, step)
+        avg.update(step)
         d = ema_decay(step, 0.5)
         for n, p in net.named_parameters():
             expected[n] = d * expected[n] + (1 - d) * p.detach()
@@ -49,16 +49,16 @@ def test_applied_swaps_the_average_in_and_restores_the_live_weights():
     avg = WeightAverage(net, decay=0.9)
     live = {k: v.clone() for k, v in net.state_dict().items()}
     with torch.no_grad():
-        for a in avg.avg:
+        for a in avg.avg.values():
             a.add_(1.0)
     x = torch.randn(5, 3)
-    with avg.applied(net):
+    with avg.applied():
         for n, p in net.named_parameters():
             torch.testing.assert_close(p, live[n] + 1.0)
         y_avg = net(x)
     for k, v in net.state_dict().items():
         assert torch.equal(v, live[k]), k
-    state = avg.module_state(net)
+    state = avg.module_state()
     assert set(state) == set(live) and torch.equal(state["const"], live["const"])  # buffers from the live module
     other = _net()
     other.load_state_dict(state)

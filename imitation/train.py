@@ -48,6 +48,7 @@ from d2p_rl.imitation.losses import (
     balance_loss,
     cluster_labels,
     fit_maneuver_clusters,
+    keyframes,
     lambda_router,
     router_stats,
     router_supervision,
@@ -86,6 +87,10 @@ class LossConfig:
     # (after rsu_dropout). 1 = off; other values need data collected with a contrast policy.
     contrast_weight: float = 1.0
     contrast_threshold: float = 0.5  # [m]
+    # L1 weight of the keyframes: samples whose expert plan starts from standstill or comes to a stop
+    # (speed now vs the plan's end speed on either side of keyframe_speed; losses.keyframes). 1 = off.
+    keyframe_weight: float = 1.0
+    keyframe_speed: float = 0.5  # [m/s] below this a vehicle counts as standing still
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
     lambda_moe: float = 0.01  # weight of the Switch load-balance loss
@@ -102,6 +107,8 @@ class LossConfig:
             check_range(f"loss.scenario_weights.{name}", w, 0.0)
         check_range("loss.contrast_weight", self.contrast_weight, 0.0)
         check_range("loss.contrast_threshold", self.contrast_threshold, 0.0)
+        check_range("loss.keyframe_weight", self.keyframe_weight, 0.0)
+        check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
 
 
 @dataclass
@@ -379,6 +386,11 @@ class Objective(nn.Module):
             critical = rsu_critical(batch["contrast_gap"], obs["rsu_valid"], cfg.contrast_threshold)  # (B,)
             w = torch.where(critical, cfg.contrast_weight, 1.0).to(batch["waypoints"].dtype)  # (B,)
             sample_w = w if sample_w is None else sample_w * w
+        if cfg.keyframe_weight != 1.0:
+            key = keyframes(obs["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
+                            S.POLICY_DT)  # (B,)
+            w = torch.where(key, cfg.keyframe_weight, 1.0).to(batch["waypoints"].dtype)  # (B,)
+            sample_w = w if sample_w is None else sample_w * w
         l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
         zero = l1.new_zeros(())
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
@@ -397,12 +409,14 @@ class Objective(nn.Module):
 def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], batch_size: int,
              device: torch.device, max_batches: int = 0, n_experts: int = 6,
              centres: torch.Tensor | None = None, scale: torch.Tensor | None = None,
-             critical_threshold: float | None = None) -> dict[str, Any]:
+             critical_threshold: float | None = None, keyframe_speed: float | None = None) -> dict[str, Any]:
     """ADE / FDE [m] overall and per scenario, router statistics and the maneuver x expert counts; with
     ``critical_threshold`` (data collected with a contrast policy) also the ADE of the RSU-critical samples
-    (``contrast_gap >= critical_threshold``, RSU message valid), ``val/ade/rsu_critical``."""
+    (``contrast_gap >= critical_threshold``, RSU message valid), ``val/ade/rsu_critical``; with
+    ``keyframe_speed`` the ADE of the keyframes (:func:`~d2p_rl.imitation.losses.keyframes`) that start from
+    standstill and that come to a stop, ``val/ade/keyframe_start`` / ``val/ade/keyframe_stop``."""
     planner.eval()
-    ade_all, fde_all, scen_all, crit_all = [], [], [], []
+    ade_all, fde_all, scen_all, crit_all, key_all = [], [], [], [], []
     idx_by_tok: dict[str, list[torch.Tensor]] = {}
     logit_by_tok: dict[str, list[torch.Tensor]] = {}
     labels_all = []
@@ -419,6 +433,11 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         scen_all.append(batch["scenario"].cpu())
         if critical_threshold is not None:
             crit_all.append(rsu_critical(batch["contrast_gap"], batch["rsu_valid"], critical_threshold).cpu())
+        if keyframe_speed is not None:
+            key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], keyframe_speed,
+                            S.POLICY_DT)  # (B,)
+            start = batch["speed"][:, 0] < keyframe_speed  # (B,) a keyframe of a stopped car is a start
+            key_all.append(torch.stack([key & start, key & ~start], dim=-1).cpu())  # (B, 2)
         for name, ix in out.expert_indices.items():
             idx_by_tok.setdefault(name, []).append(ix.cpu())
             logit_by_tok.setdefault(name, []).append(out.router_logits[name].cpu())
@@ -438,6 +457,12 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         result["val/rsu_critical_samples"] = int(crit.sum())
         if crit.any():
             result["val/ade/rsu_critical"] = float(ade[crit].mean())
+    if key_all:
+        key = torch.cat(key_all)  # (N, 2): start, stop
+        for j, kind in enumerate(("start", "stop")):
+            result[f"val/keyframe_{kind}_samples"] = int(key[:, j].sum())
+            if key[:, j].any():
+                result[f"val/ade/keyframe_{kind}"] = float(ade[key[:, j]].mean())
     idx = {k: torch.cat(v) for k, v in idx_by_tok.items()}
     logits = {k: torch.cat(v) for k, v in logit_by_tok.items()}
     result.update({k.replace("moe/", "val_moe/"): v for k, v in router_stats(idx, logits).items()})
@@ -744,7 +769,7 @@ def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, c
     if not val_idx or not ddp.main:
         return {}
     res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
-                   centres.to(device), scale.to(device), critical_threshold)
+                   centres.to(device), scale.to(device), critical_threshold, cfg.loss.keyframe_speed)
     log.log(step, {k: v for k, v in res.items() if k != "activation"})
     tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m")
     return {**res, "step": step}

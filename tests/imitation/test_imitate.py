@@ -14,7 +14,7 @@ from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.imitation.dataset import ExpertDataset, collate
-from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters
+from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters, keyframes
 from d2p_rl.imitation.train import (
     ImitateConfig,
     Objective,
@@ -173,6 +173,68 @@ def test_validation_reports_the_ade_of_the_rsu_critical_samples(data):
     assert 0 < int(crit.sum()) < len(idx) and res["val/rsu_critical_samples"] == int(crit.sum())
     assert res["val/ade/rsu_critical"] == pytest.approx(float(ade[crit].mean()), rel=1e-5)
     assert "val/ade/rsu_critical" not in validate(planner, ds, idx, 16, torch.device("cpu"))  # no contrast data
+
+
+def _motion(speed_now: float, start_speed: float, end_speed: float) -> torch.Tensor:
+    """(10, 2) waypoints straight ahead whose speed goes linearly from start_speed to end_speed [m/s]."""
+    v = torch.linspace(start_speed, end_speed, S.T_FUTURE)
+    return torch.stack([torch.cumsum(v * S.POLICY_DT, 0), torch.zeros(S.T_FUTURE)], dim=-1)
+
+
+def test_keyframes_are_starts_from_standstill_and_stops_with_a_complete_plan():
+    # (speed now, plan) per sample: start, stop, cruise, stand, start with a missing waypoint, the edge speed
+    speed = torch.tensor([[0.0], [5.0], [5.0], [0.0], [0.0], [0.5], [0.49]])
+    wp = torch.stack([_motion(0, 0.5, 3.0), _motion(5, 4.0, 0.0), _motion(5, 5.0, 5.0), _motion(0, 0.0, 0.0),
+                      _motion(0, 0.5, 3.0), _motion(0.5, 0.5, 0.45), _motion(0.49, 0.5, 0.6)])
+    valid = torch.ones(7, S.T_FUTURE, dtype=torch.bool)
+    valid[4, -1] = False
+    key = keyframes(speed, wp, valid, still_speed=0.5, dt=S.POLICY_DT)
+    # sample 5: moving at the threshold, the plan ends just below it (a stop); sample 6: the converse (a start)
+    assert key.tolist() == [True, True, False, False, False, True, True]
+
+
+def test_keyframe_weight_weights_the_starts_and_stops(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(4)])
+    batch["speed"] = torch.tensor([[0.0], [5.0], [5.0], [0.0]])
+    batch["waypoints"] = torch.stack([_motion(0, 0.5, 3.0), _motion(5, 4.0, 0.0), _motion(5, 5.0, 5.0),
+                                      _motion(0, 0.0, 0.0)])
+    planner = build_planner(load_planner_config("tiny")).eval()
+    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    loss = replace(ImitateConfig().loss, keyframe_weight=3.0)
+    with torch.no_grad():
+        _, parts, out = Objective(planner, loss, *args)(batch, 0.0)
+        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0)
+    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
+    w = torch.tensor([3.0, 3.0, 1.0, 1.0])
+    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(plain["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="loss.keyframe_weight"):
+        merge_config(ImitateConfig, overrides=["loss.keyframe_weight=-1"])
+    with pytest.raises(ValueError, match="loss.keyframe_speed"):
+        merge_config(ImitateConfig, overrides=["loss.keyframe_speed=-0.5"])
+
+
+def test_validation_reports_the_ade_of_the_start_and_stop_keyframes(data):
+    ds = ExpertDataset(data, min_future=10).load_into_memory()
+    ds._mem["speed"][::3] = 0.0  # every third frame stands still: those whose plan ends moving are starts
+    ds._mem["speed"][1::3] = 5.0
+    ds._mem["waypoints"][1::3] = _motion(5, 4.0, 0.0)  # every third frame moves and its plan stops: stops
+    idx = list(range(len(ds)))
+    planner = build_planner(load_planner_config("tiny")).eval()
+    res = validate(planner, ds, idx, 16, torch.device("cpu"), keyframe_speed=0.5)
+    batch = ds.batch(idx)
+    with torch.no_grad():
+        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+    ade, _ = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
+    key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], 0.5, S.POLICY_DT)
+    start = key & (batch["speed"][:, 0] < 0.5)
+    stop = key & (batch["speed"][:, 0] >= 0.5)
+    assert res["val/keyframe_start_samples"] == int(start.sum()) > 0
+    assert res["val/keyframe_stop_samples"] == int(stop.sum()) > 0
+    assert res["val/ade/keyframe_start"] == pytest.approx(float(ade[start].mean()), rel=1e-5)
+    assert res["val/ade/keyframe_stop"] == pytest.approx(float(ade[stop].mean()), rel=1e-5)
+    assert "val/keyframe_stop_samples" not in validate(planner, ds, idx, 16, torch.device("cpu"))
 
 
 def test_rsu_dropout_mask_is_seeded_per_step():

@@ -12,6 +12,7 @@ optim:
   warmup_steps: 30
 loss:
   router_anneal_steps: 100
+  keyframe_weight: 3.0  # as the default config
 eval_config: default
 eval_benchmark: default
 eval_workers: 2

@@ -18,6 +18,9 @@ loss:
   lambda_router: 0.03
   router_anneal_steps: 1000
   lambda_moe: 0.01
+  # starts from standstill and stops (losses.keyframes, ~17 % of the samples) weigh 3x: the copycat
+  # planner otherwise stays stopped and brakes late (README, session 14: full +9.29 / +1.78 over 2 seeds)
+  keyframe_weight: 3.0
 eval_config: default
 eval_benchmark: default
 eval_workers: 2

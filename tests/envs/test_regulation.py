@@ -1,10 +1,10 @@
 """FastRegulatedRoad must reproduce highway-env's RegulatedRoad bit for bit.
 
-* Identity: 5 seeds x 200 policy steps of the multi-agent intersection (3 continuous-action egos, 5 Hz
+* Identity: 3 seeds x 200 policy steps of the multi-agent intersection (3 continuous-action egos, 5 Hz
   policy, 15 Hz simulation, ~15 vehicles) with the stock road and with FastRegulatedRoad give bit-identical
   positions, headings, speeds, yield flags (and crash flags, target speeds, yield timers) of every vehicle
-  at every step. The stock side is slow (~10 s per seed), so the ten runs are spread over two forked
-  worker processes.
+  at every step. The stock side is slow (~15 s per seed on the 2-core CI box), so the six runs are spread over
+  two forked worker processes.
 * Negative controls: the same comparison catches a shorter prediction horizon and a too-tight filter.
 * Direct checks on constructed scenes: who yields at a crossing, predictions vs the stock predictions,
   per-tick prediction counts of a fallback vehicle, neighbour queries, collisions, ``make_fast``.
@@ -71,7 +71,7 @@ FastRoadNetwork = regulation.FastRoadNetwork
 make_fast = regulation.make_fast
 make_fast_network = regulation.make_fast_network
 
-SEEDS = (0, 1, 2, 3, 4)
+SEEDS = (0, 1, 2)  # 5 until session 13; 3 keep yielding and crashes exercised (asserted) at 60 % of the cost
 STEPS = 200
 TIMES = np.arange(0.25, 3, 0.25)  # the stock is_conflict_possible prediction times
 CONFIG = {

@@ -384,13 +384,11 @@ class Objective(nn.Module):
         sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
         if cfg.contrast_weight != 1.0:
             critical = rsu_critical(batch["contrast_gap"], obs["rsu_valid"], cfg.contrast_threshold)  # (B,)
-            w = torch.where(critical, cfg.contrast_weight, 1.0).to(batch["waypoints"].dtype)  # (B,)
-            sample_w = w if sample_w is None else sample_w * w
+            sample_w = _weigh(sample_w, critical, cfg.contrast_weight)
         if cfg.keyframe_weight != 1.0:
             key = keyframes(obs["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
                             S.POLICY_DT)  # (B,)
-            w = torch.where(key, cfg.keyframe_weight, 1.0).to(batch["waypoints"].dtype)  # (B,)
-            sample_w = w if sample_w is None else sample_w * w
+            sample_w = _weigh(sample_w, key, cfg.keyframe_weight)
         l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
         zero = l1.new_zeros(())
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
@@ -403,6 +401,12 @@ class Objective(nn.Module):
         parts = {"train/l1": l1.detach(), "train/router": (router / n_tok).detach(),
                  "train/balance": (balance / n_tok).detach()}
         return loss, parts, out
+
+
+def _weigh(sample_w: torch.Tensor | None, mask: torch.Tensor, weight: float) -> torch.Tensor:
+    """Per-sample L1 weights (B,) times ``weight`` where ``mask`` (B,) is set; ``None`` stands for all ones."""
+    w = torch.where(mask, weight, 1.0)  # (B,)
+    return w if sample_w is None else sample_w * w
 
 
 @torch.no_grad()

@@ -108,27 +108,40 @@ def test_rsu_dropout_removes_the_road_stream_of_the_dropped_samples_only(data):
     assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
 
 
+def _assert_weighted_l1(planner, loss, batch: dict, w: torch.Tensor, drop: torch.Tensor | None = None,
+                        scenario_weight: torch.Tensor | None = None) -> None:
+    """The objective's L1 under ``loss`` is the ``w``-weighted mean of the per-sample L1, the default loss's the
+    plain mean (every waypoint of ``batch`` valid)."""
+    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    with torch.no_grad():
+        _, parts, out = Objective(planner, loss, *args, scenario_weight=scenario_weight)(batch, 0.0, drop)
+        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0, drop)
+    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
+    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(plain["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+
+
+def _planner_ade(planner, ds: ExpertDataset, idx: list[int]) -> tuple[dict, torch.Tensor]:
+    """The batch of ``idx`` and the planner's per-sample ADE on it, computed directly (validate's reference)."""
+    batch = ds.batch(idx)
+    with torch.no_grad():
+        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+    ade, _ = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
+    return batch, ade
+
+
 def test_scenario_weights_weight_the_l1_of_that_scenario_only(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(6)])
     names = ds.scenario_names
     batch["scenario"] = torch.tensor([0, 1, 0, 1, 0, 1]) % len(names)
     planner = build_planner(load_planner_config("tiny")).eval()
-    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
     heavy = {names[0]: 5.0}
     table = scenario_weight_table(heavy, names)
     assert table.tolist() == [5.0] + [1.0] * (len(names) - 1)
     assert scenario_weight_table({}, names) is None
-    plain = Objective(planner, ImitateConfig().loss, *args)
-    weighted = Objective(planner, replace(ImitateConfig().loss, scenario_weights=heavy), *args,
-                         scenario_weight=table)
-    with torch.no_grad():
-        _, p_parts, out = plain(batch, 0.0)
-        _, w_parts, _ = weighted(batch, 0.0)
-    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
-    w = table[batch["scenario"]]
-    torch.testing.assert_close(w_parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(p_parts["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    _assert_weighted_l1(planner, replace(ImitateConfig().loss, scenario_weights=heavy), batch,
+                        table[batch["scenario"]], scenario_weight=table)
     with pytest.raises(ConfigError, match=r"loss.scenario_weights names no_such_scene.*allowed: "):
         scenario_weight_table({"no_such_scene": 2.0}, names)
     with pytest.raises(ConfigError, match=r"loss.scenario_weights.ghost_pedestrian"):
@@ -142,15 +155,8 @@ def test_contrast_weight_weights_the_samples_where_the_rsu_matters_and_is_valid(
     batch["rsu_valid"] = torch.tensor([[1.0], [1.0], [1.0], [1.0], [0.0], [1.0]])  # sample 4: no RSU message
     drop = torch.tensor([False, False, False, False, False, True])  # sample 5: its RSU dropped in training
     planner = build_planner(load_planner_config("tiny")).eval()
-    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
     loss = replace(ImitateConfig().loss, contrast_weight=4.0, contrast_threshold=0.5)
-    with torch.no_grad():
-        _, parts, out = Objective(planner, loss, *args)(batch, 0.0, drop)
-        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0, drop)
-    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
-    w = torch.tensor([1.0, 4.0, 1.0, 4.0, 1.0, 1.0])
-    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(plain["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    _assert_weighted_l1(planner, loss, batch, torch.tensor([1.0, 4.0, 1.0, 4.0, 1.0, 1.0]), drop)
     with pytest.raises(ValueError, match="loss.contrast_weight"):
         merge_config(ImitateConfig, overrides=["loss.contrast_weight=-1"])
     # the smoke data has no contrast policy: a weight other than 1 would weight nothing, so it is refused
@@ -165,17 +171,14 @@ def test_validation_reports_the_ade_of_the_rsu_critical_samples(data):
     idx = list(range(len(ds)))
     planner = build_planner(load_planner_config("tiny")).eval()
     res = validate(planner, ds, idx, 16, torch.device("cpu"), critical_threshold=0.5)
-    batch = ds.batch(idx)
-    with torch.no_grad():
-        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
-    ade, _ = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
+    batch, ade = _planner_ade(planner, ds, idx)
     crit = (batch["contrast_gap"] >= 0.5) & (batch["rsu_valid"][:, 0] > 0)
     assert 0 < int(crit.sum()) < len(idx) and res["val/rsu_critical_samples"] == int(crit.sum())
     assert res["val/ade/rsu_critical"] == pytest.approx(float(ade[crit].mean()), rel=1e-5)
     assert "val/ade/rsu_critical" not in validate(planner, ds, idx, 16, torch.device("cpu"))  # no contrast data
 
 
-def _motion(speed_now: float, start_speed: float, end_speed: float) -> torch.Tensor:
+def _motion(start_speed: float, end_speed: float) -> torch.Tensor:
     """(10, 2) waypoints straight ahead whose speed goes linearly from start_speed to end_speed [m/s]."""
     v = torch.linspace(start_speed, end_speed, S.T_FUTURE)
     return torch.stack([torch.cumsum(v * S.POLICY_DT, 0), torch.zeros(S.T_FUTURE)], dim=-1)
@@ -184,8 +187,8 @@ def _motion(speed_now: float, start_speed: float, end_speed: float) -> torch.Ten
 def test_keyframes_are_starts_from_standstill_and_stops_with_a_complete_plan():
     # (speed now, plan) per sample: start, stop, cruise, stand, start with a missing waypoint, the edge speed
     speed = torch.tensor([[0.0], [5.0], [5.0], [0.0], [0.0], [0.5], [0.49]])
-    wp = torch.stack([_motion(0, 0.5, 3.0), _motion(5, 4.0, 0.0), _motion(5, 5.0, 5.0), _motion(0, 0.0, 0.0),
-                      _motion(0, 0.5, 3.0), _motion(0.5, 0.5, 0.45), _motion(0.49, 0.5, 0.6)])
+    wp = torch.stack([_motion(0.5, 3.0), _motion(4.0, 0.0), _motion(5.0, 5.0), _motion(0.0, 0.0),
+                      _motion(0.5, 3.0), _motion(0.5, 0.45), _motion(0.5, 0.6)])
     valid = torch.ones(7, S.T_FUTURE, dtype=torch.bool)
     valid[4, -1] = False
     key = keyframes(speed, wp, valid, still_speed=0.5, dt=S.POLICY_DT)
@@ -197,18 +200,11 @@ def test_keyframe_weight_weights_the_starts_and_stops(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(4)])
     batch["speed"] = torch.tensor([[0.0], [5.0], [5.0], [0.0]])
-    batch["waypoints"] = torch.stack([_motion(0, 0.5, 3.0), _motion(5, 4.0, 0.0), _motion(5, 5.0, 5.0),
-                                      _motion(0, 0.0, 0.0)])
+    batch["waypoints"] = torch.stack([_motion(0.5, 3.0), _motion(4.0, 0.0), _motion(5.0, 5.0),
+                                      _motion(0.0, 0.0)])
     planner = build_planner(load_planner_config("tiny")).eval()
-    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
     loss = replace(ImitateConfig().loss, keyframe_weight=3.0)
-    with torch.no_grad():
-        _, parts, out = Objective(planner, loss, *args)(batch, 0.0)
-        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0)
-    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
-    w = torch.tensor([3.0, 3.0, 1.0, 1.0])
-    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(plain["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    _assert_weighted_l1(planner, loss, batch, torch.tensor([3.0, 3.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="loss.keyframe_weight"):
         merge_config(ImitateConfig, overrides=["loss.keyframe_weight=-1"])
     with pytest.raises(ValueError, match="loss.keyframe_speed"):
@@ -219,14 +215,11 @@ def test_validation_reports_the_ade_of_the_start_and_stop_keyframes(data):
     ds = ExpertDataset(data, min_future=10).load_into_memory()
     ds._mem["speed"][::3] = 0.0  # every third frame stands still: those whose plan ends moving are starts
     ds._mem["speed"][1::3] = 5.0
-    ds._mem["waypoints"][1::3] = _motion(5, 4.0, 0.0)  # every third frame moves and its plan stops: stops
+    ds._mem["waypoints"][1::3] = _motion(4.0, 0.0)  # every third frame moves and its plan stops: stops
     idx = list(range(len(ds)))
     planner = build_planner(load_planner_config("tiny")).eval()
     res = validate(planner, ds, idx, 16, torch.device("cpu"), keyframe_speed=0.5)
-    batch = ds.batch(idx)
-    with torch.no_grad():
-        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
-    ade, _ = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
+    batch, ade = _planner_ade(planner, ds, idx)
     key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], 0.5, S.POLICY_DT)
     start = key & (batch["speed"][:, 0] < 0.5)
     stop = key & (batch["speed"][:, 0] >= 0.5)

@@ -40,6 +40,7 @@ from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
 from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
 from d2p_rl.envs.controller import FOLLOWER_VERSION
+from d2p_rl.imitation.augment import EGO_BLACKOUT_STREAM, RSU_DROPOUT_STREAM, augment_mask, black_out, footprint
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.ema import WeightAverage
 from d2p_rl.imitation.ensemble import EnsembleConfig
@@ -57,6 +58,7 @@ from d2p_rl.imitation.losses import (
 )
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig, load_planner_config
+from d2p_rl.model.fusion import rsu_link
 
 
 @dataclass
@@ -167,6 +169,9 @@ class ImitateConfig:
     precision: str = "fp32"  # "fp32", "bf16" (autocast of the training forward; the planning head stays fp32) or
     # "auto": bf16 where the hardware has it natively (CUDA bf16, CPU AVX512-BF16 / AMX), else fp32
     rsu_dropout: float = 0.0  # probability that a training sample loses its whole RSU stream (rsu_valid := 0)
+    # probability that a training sample whose RSU message stays valid loses the road users and visibility of its
+    # own raster inside the RSU's window (imitation/augment.py): the planner must read them from the road stream
+    ego_blackout: float = 0.0
     # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
     # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)
     ema: float = 0.0
@@ -191,6 +196,7 @@ class ImitateConfig:
         check_range("num_workers", self.num_workers, 0)
         check_choice("precision", self.precision, ["fp32", "bf16", "auto"])
         check_range("rsu_dropout", self.rsu_dropout, 0.0, 1.0)
+        check_range("ego_blackout", self.ego_blackout, 0.0, 1.0)
         check_range("ema", self.ema, 0.0, 0.9999)
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
@@ -283,12 +289,6 @@ def batch_loader(dataset: ExpertDataset | ConcatExpertDataset, index_batches: li
                       prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
 
 
-def rsu_dropout_mask(n: int, p: float, seed: int, step: int) -> np.ndarray:
-    """(n,) bool: the samples of global step ``step`` that lose their RSU stream; seeded by (seed, step)
-    so a resumed run draws the same masks."""
-    return np.random.default_rng([seed, step, 0x52535544]).random(n) < p
-
-
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -371,14 +371,20 @@ class Objective(nn.Module):
         # (n_scenarios,) L1 weight per scenario index (scenario_weight_table) or None: uniform
         self.register_buffer("scenario_weight", scenario_weight, persistent=False)
 
-    def forward(self, batch: dict[str, torch.Tensor], lam_router: float,
-                rsu_drop: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
+    def forward(self, batch: dict[str, torch.Tensor], lam_router: float, rsu_drop: torch.Tensor | None = None,
+                ego_blackout: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
         """``rsu_drop`` (B,) bool: samples whose RSU stream is removed (``rsu_valid`` := 0, which masks
-        every road token exactly), the RSU-dropout augmentation."""
+        every road token exactly), the RSU-dropout augmentation. ``ego_blackout`` (B,) bool: samples whose own
+        raster is made occluded inside the RSU window (:func:`~d2p_rl.imitation.augment.black_out`); only
+        those whose RSU message is still valid after ``rsu_drop`` are touched."""
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         if rsu_drop is not None:
             obs["rsu_valid"] = obs["rsu_valid"].masked_fill(rsu_drop[:, None].to(obs["rsu_valid"].device), 0)
+        if ego_blackout is not None:
+            valid, pose = rsu_link(obs)  # (B,), (B, 3) zeroed where invalid
+            hit = ego_blackout.to(valid.device) & valid  # (B,)
+            obs["bev"] = black_out(obs["bev"], footprint(pose) & hit[:, None, None])
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
         sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
@@ -624,6 +630,9 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
 
     # model, clusters, optimiser ----------------------------------------------------------------------
     mcfg = planner_config(cfg)
+    if cfg.ego_blackout > 0 and mcfg.fusion == "none":
+        raise ConfigError(f"ego_blackout={cfg.ego_blackout} hides road users the road stream would show, but the "
+                          f"model ({' + '.join(cfg.model)}) has fusion='none' (no road stream); set ego_blackout=0")
     planner = build_planner(mcfg).to(device)
     start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
     ckpt = load_checkpoint(out / "last.pt") if resume else None
@@ -712,9 +721,13 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             for b, cpu_batch in zip(todo, loader):
                 batch = to_device(cpu_batch, device)
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
-                drop = (torch.from_numpy(rsu_dropout_mask(len(b), cfg.rsu_dropout, cfg.seed, step)[rank_slice])
+                drop = (torch.from_numpy(augment_mask(len(b), cfg.rsu_dropout, cfg.seed, step,
+                                                      RSU_DROPOUT_STREAM)[rank_slice])
                         if cfg.rsu_dropout > 0 else None)
-                loss, parts, pout = model(batch, lam, drop)
+                blind = (torch.from_numpy(augment_mask(len(b), cfg.ego_blackout, cfg.seed, step,
+                                                       EGO_BLACKOUT_STREAM)[rank_slice])
+                         if cfg.ego_blackout > 0 else None)
+                loss, parts, pout = model(batch, lam, drop, blind)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip, foreach=True)

@@ -21,7 +21,6 @@ from d2p_rl.imitation.train import (
     batch_loader,
     imitate,
     resolve_precision,
-    rsu_dropout_mask,
     scenario_weight_table,
     validate,
 )
@@ -72,8 +71,8 @@ def test_loss_decreases_when_overfitting_a_fixed_batch(data):
     assert losses[-1] < 0.5 * losses[0]
 
 
-@pytest.mark.parametrize("extra", [{}, {"rsu_dropout": 0.5, "precision": "bf16", "num_workers": 1}],
-                         ids=["plain", "dropout-bf16-loader"])
+@pytest.mark.parametrize("extra", [{}, {"rsu_dropout": 0.5, "ego_blackout": 0.5, "precision": "bf16",
+                                         "num_workers": 1}], ids=["plain", "dropout-blackout-bf16-loader"])
 def test_resume_equals_uninterrupted(data, tmp_path, extra):
     imitate(_cfg(max_steps=3, **extra), out=tmp_path / "a", data=data)
     imitate(_cfg(max_steps=6, **extra), out=tmp_path / "a", data=data, resume=tmp_path / "a")
@@ -230,14 +229,6 @@ def test_validation_reports_the_ade_of_the_start_and_stop_keyframes(data):
     assert "val/keyframe_stop_samples" not in validate(planner, ds, idx, 16, torch.device("cpu"))
 
 
-def test_rsu_dropout_mask_is_seeded_per_step():
-    m = rsu_dropout_mask(20000, 0.2, seed=0, step=5)
-    assert m.dtype == bool and abs(m.mean() - 0.2) < 0.01
-    assert np.array_equal(m, rsu_dropout_mask(20000, 0.2, seed=0, step=5))
-    assert not np.array_equal(m, rsu_dropout_mask(20000, 0.2, seed=0, step=6))
-    assert not rsu_dropout_mask(100, 0.0, seed=0, step=0).any()
-
-
 def test_bf16_autocast_keeps_waypoints_in_fp32(data):
     ds = ExpertDataset(data, min_future=10)
     obs = {k: v for k, v in collate([ds[i] for i in range(4)]).items() if k in S.VEHICLE_OBS_KEYS}
@@ -319,6 +310,8 @@ def test_bad_config_values_are_named():
         merge_config(ImitateConfig, {"precision": "fp16"})
     with pytest.raises(ValueError, match="rsu_dropout"):
         merge_config(ImitateConfig, {"rsu_dropout": 1.5})
+    with pytest.raises(ValueError, match="ego_blackout"):
+        merge_config(ImitateConfig, {"ego_blackout": -0.1})
     with pytest.raises(ValueError, match="num_workers"):
         merge_config(ImitateConfig, {"num_workers": -1})
     assert S.T_FUTURE == 10

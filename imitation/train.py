@@ -289,6 +289,11 @@ def batch_loader(dataset: ExpertDataset | ConcatExpertDataset, index_batches: li
                       prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
 
 
+def _local_mask(n: int, p: float, seed: int, step: int, stream: int, rank_slice: slice) -> torch.Tensor | None:
+    """This rank's part of the (n,) augmentation mask of global step ``step`` (``augment_mask``), None when off."""
+    return torch.from_numpy(augment_mask(n, p, seed, step, stream)[rank_slice]) if p > 0 else None
+
+
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -721,12 +726,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             for b, cpu_batch in zip(todo, loader):
                 batch = to_device(cpu_batch, device)
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
-                drop = (torch.from_numpy(augment_mask(len(b), cfg.rsu_dropout, cfg.seed, step,
-                                                      RSU_DROPOUT_STREAM)[rank_slice])
-                        if cfg.rsu_dropout > 0 else None)
-                blind = (torch.from_numpy(augment_mask(len(b), cfg.ego_blackout, cfg.seed, step,
-                                                       EGO_BLACKOUT_STREAM)[rank_slice])
-                         if cfg.ego_blackout > 0 else None)
+                drop = _local_mask(len(b), cfg.rsu_dropout, cfg.seed, step, RSU_DROPOUT_STREAM, rank_slice)
+                blind = _local_mask(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
                 loss, parts, pout = model(batch, lam, drop, blind)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from d2p_rl import spaces as S
+from d2p_rl.envs.raster import VELOCITY_ZERO
 from d2p_rl.geometry import RasterGrid
 from d2p_rl.model.warp import pose_to_theta
 
@@ -31,8 +32,10 @@ EGO_BLACKOUT_STREAM = 0x45474F42
 
 OBJECT_CHANNELS = ("vehicles", "vrus")  # ego layers a blackout clears to 0
 VELOCITY_CHANNELS = ("vx", "vy")  # ... and sets to the code of "no object" (envs.raster.VELOCITY_ZERO)
-VELOCITY_NONE = 128
 HIDDEN_CHANNELS = ("visibility",)  # ... and marks not visible (0), as occlusion does
+# per EGO_CHANNELS entry: whether a blackout overwrites it, and with which code
+_HIDDEN = torch.tensor([c in OBJECT_CHANNELS + VELOCITY_CHANNELS + HIDDEN_CHANNELS for c in S.EGO_CHANNELS])
+_FILL = torch.tensor([VELOCITY_ZERO if c in VELOCITY_CHANNELS else 0 for c in S.EGO_CHANNELS], dtype=torch.uint8)
 
 
 def augment_mask(n: int, p: float, seed: int, step: int, stream: int) -> np.ndarray:
@@ -51,19 +54,9 @@ def footprint(pose: torch.Tensor, src: RasterGrid = S.RSU_GRID, dst: RasterGrid 
     return (grid.abs() <= 1.0).all(-1)  # (B, H, W)
 
 
-def _index(names: tuple[str, ...]) -> list[int]:
-    return [S.EGO_CHANNELS.index(c) for c in names]
-
-
 def black_out(bev: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
     """Ego rasters (B, T, C, H, W) uint8 with ``region`` (B, H, W) bool made occluded in every frame: object
     layers 0, velocity layers "no object", visibility 0; the static layers (drivable area, lanes, route) stay.
     Returns a new tensor."""
-    B, T, C, H, W = bev.shape
-    out = bev.clone()
-    hide = region[:, None, :, :].expand(B, T, H, W)  # (B, T, H, W)
-    for idx, value in ((_index(OBJECT_CHANNELS), 0), (_index(VELOCITY_CHANNELS), VELOCITY_NONE),
-                       (_index(HIDDEN_CHANNELS), 0)):
-        for c in idx:
-            out[:, :, c].masked_fill_(hide, value)
-    return out
+    hide = region[:, None, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, 1, C, H, W)
+    return torch.where(hide, _FILL.to(bev.device)[:, None, None], bev)  # (B, T, C, H, W)

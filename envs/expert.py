@@ -91,7 +91,7 @@ class ExpertPolicy:
         sig = np.arange(s0, min(s0 + cfg.lookahead, route.length) + 1e-6, cfg.path_step)
         if len(sig) < 3:
             sig = np.linspace(s0, route.length + 2 * cfg.path_step, 3)
-        pts = np.array([route.point_at(s) for s in sig])
+        pts = route.points_at(sig)
         d = np.diff(pts, axis=0)
         heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
         kappa = np.abs(np.gradient(heading, cfg.path_step)) if len(heading) > 1 else np.zeros(1)
@@ -165,7 +165,7 @@ class ExpertPolicy:
             return np.array([o._pose_at(min(o.s + speed * t, o.path_length))[0] for t in times])
         if ego_name is not None:
             w = env.vehicles[ego_name]
-            return np.array([w.route.point_at(w.score.position_s + speed * t) for t in times])
+            return w.route.points_at(w.score.position_s + speed * times)
         if isinstance(o, ControlledVehicle) and o.route:
             return np.array(o.predict_trajectory_constant_speed(times)[0])
         return o.position + times[:, None] * o.velocity

@@ -48,7 +48,7 @@ class RoutePolicy:
             if a not in env.vehicles:
                 continue
             v = env.vehicles[a]
-            pts = np.array([v.route.point_at(v.score.progress + d) for d in steps])
+            pts = v.route.points_at(v.score.progress + steps)
             out[a] = world_to_frame(pts, pose_of(v.ego)).astype(np.float32)
         return out
 

@@ -1,6 +1,7 @@
 # The D2P planner (configs/model/default.yaml) trained by imitation on the default expert dataset
 # (configs/collect/default.yaml, collected first unless --data is given), then evaluated in closed loop.
-# Sized for <= 30 minutes on the 2-core CPU, dataset included (stage times in the README).
+# Aimed at <= 30 minutes on the 2-core CPU, dataset included; measured 39.8 min from nothing on the AVX2-only box
+# (fp32, README session 16), 25-29 min on one with native bf16 (sessions 8-9).
 model: [default]
 data: default
 epochs: 4

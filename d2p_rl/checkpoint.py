@@ -17,9 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-
-class CheckpointError(ValueError):
-    """A checkpoint cannot be used here; the message says why (e.g. which keys mismatch)."""
+from d2p_rl.config import CheckpointError  # defined there, torch-free, so that the CLI can report it
 
 
 def versions() -> dict[str, str]:

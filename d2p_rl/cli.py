@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from d2p_rl.config import ConfigError, load_config
+from d2p_rl.config import CheckpointError, ConfigError, load_config
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,9 @@ class Command:
 
 COMMANDS: dict[str, Command] = {
     "render": Command("write a GIF/MP4 of an episode (top-down view, optional rasters)",
-                      "d2p_rl.envs.render:RenderConfig", "d2p_rl.envs.render:render_episode", "render"),
+                      "d2p_rl.envs.render:RenderConfig", "d2p_rl.envs.render:render_episode", "render",
+                      flags={"--checkpoint": {"default": None,
+                                              "help": "a planner checkpoint (.pt) to drive every vehicle with"}}),
     "collect": Command("roll out the expert and write an imitation dataset (memory-mapped TensorDict)",
                        "d2p_rl.imitation.collect:CollectConfig", "d2p_rl.imitation.collect:collect", "collect",
                        flags={"--resume": {"action": "store_true",
@@ -141,6 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_command(name, args.config, args.overrides, args.out, **_flag_values(commands[name], args))
     except ConfigError as err:
         print(f"d2p-rl {name}: config error: {err}", file=sys.stderr)
+        return 2
+    except CheckpointError as err:  # a missing, unreadable or mismatched checkpoint: its message, not a traceback
+        print(f"d2p-rl {name}: checkpoint error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"d2p-rl {name}: interrupted", file=sys.stderr)

@@ -24,6 +24,11 @@ class ConfigError(ValueError):
     """A configuration value, key or file is invalid; the message names it and what is allowed."""
 
 
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used here; the message says why (e.g. which keys mismatch). Re-exported by
+    :mod:`d2p_rl.checkpoint`; defined here, torch-free, so that the CLI can report it."""
+
+
 def config_root() -> Path:
     """Folder holding ``<command>/<name>.yaml`` (the repo's ``configs/``, shipped as ``d2p_rl.configs``)."""
     return Path(str(importlib.resources.files("d2p_rl.configs")))

@@ -23,6 +23,7 @@ from d2p_rl.envs.core import RSU_POSE, V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, pose_of
 from d2p_rl.geometry import RasterGrid, frame_to_world, world_to_frame
+from d2p_rl.imitation.ensemble import EnsembleConfig
 
 COLORS = {
     "background": (46, 52, 46), "road": (96, 96, 96), "line": (220, 220, 220), "building": (140, 100, 70),
@@ -33,11 +34,14 @@ COLORS = {
 
 @dataclass
 class RenderConfig:
-    """``d2p-rl render``: one episode with a scripted policy, written as a GIF or MP4."""
+    """``d2p-rl render``: one episode with a scripted policy (or a planner checkpoint, ``--checkpoint``),
+    written as a GIF or MP4."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
-    policy: str = "route"  # a name in d2p_rl.envs.POLICIES
+    policy: str = "route"  # a name in d2p_rl.envs.POLICIES (ignored with --checkpoint)
+    # plan fusion of a checkpoint's planner (--checkpoint only), as `evaluate` drives it by default
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     seed: int = 0
     max_steps: int = 0  # stop after this many steps (0 = until the episode ends)
     format: str = "gif"  # "gif" or "mp4" (mp4 needs imageio-ffmpeg)
@@ -178,13 +182,18 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     return path
 
 
-def render_episode(cfg: RenderConfig, out: Path | None = None) -> dict:
-    """Run one episode of ``cfg.policy`` and write ``episode.<format>`` (and ``config.yaml``) to ``out``."""
+def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path | str | None = None) -> dict:
+    """Run one episode of ``cfg.policy``, or of the planner in ``checkpoint`` driving every vehicle with its
+    plans fused as ``cfg.ensemble`` says (as ``d2p-rl evaluate --checkpoint`` drives it), and write
+    ``episode.<format>``, ``config.yaml`` and ``summary.json`` to ``out``."""
+    from d2p_rl.imitation.policy import CheckpointPolicyFactory  # torch only when a planner drives
+
+    factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble) if checkpoint is not None else POLICIES[cfg.policy]
     out = Path(out) if out is not None else Path("runs/render")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
     env = V2XParallelEnv(cfg.env, cfg.channel)
-    policy = POLICIES[cfg.policy]()
+    policy = factory()
     obs, _ = env.reset(seed=cfg.seed)
     policy.reset(env)
     frames = [compose(env, cfg, obs)]
@@ -198,6 +207,7 @@ def render_episode(cfg: RenderConfig, out: Path | None = None) -> dict:
             bar.update()
     path = write_video(frames, out / f"episode.{cfg.format}", cfg.fps)
     summary = {"path": str(path), "frames": len(frames), "scenario": env.scenario.name,
+               "policy": f"checkpoint {checkpoint}" if checkpoint is not None else cfg.policy,
                "routes": {a: {"ds": v.score.ds, "rc": v.score.rc, "is": v.score.infraction_score,
                               "status": v.score.status} for a, v in env.vehicles.items()}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -112,19 +112,19 @@ class ExpertPolicy:
         leaders = self._leaders(me, sig, pts, others)
         leaders += self._conflicts(env, agent, me, sig, pts, v, others)
         # roll IDM forward over the plan horizon; leaders keep their speed along the path
-        s, speed, waypoints = s0, v, []
+        s, speed, arcs = s0, v, []
         t = 0.0
         for _ in range(S.T_FUTURE):
             gaps = [(ls + lv * t - s - l_half, lv) for ls, lv, l_half in leaders]
             gap, lead_v = min(gaps, key=lambda g: g[0]) if gaps else (None, 0.0)
             a = idm_accel(speed, v0, gap, speed - lead_v, cfg)
-            a = float(np.clip(a, -cfg.max_decel, cfg.max_accel))
+            a = min(max(float(a), -cfg.max_decel), cfg.max_accel)  # np.clip on a scalar costs ~10x more
             new_speed = max(0.0, speed + a * S.POLICY_DT)
             s += 0.5 * (speed + new_speed) * S.POLICY_DT
             speed = new_speed
             t += S.POLICY_DT
-            waypoints.append(me.route.point_at(s))
-        return world_to_frame(np.array(waypoints), pose_of(ego)).astype(np.float32)
+            arcs.append(s)
+        return world_to_frame(me.route.points_at(arcs), pose_of(ego)).astype(np.float32)
 
     def _others(self, env, agent: str) -> list:
         """The road users ``agent`` plans around: all of them (privileged); subclasses may restrict it."""

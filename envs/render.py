@@ -186,9 +186,12 @@ def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path 
     """Run one episode of ``cfg.policy``, or of the planner in ``checkpoint`` driving every vehicle with its
     plans fused as ``cfg.ensemble`` says (as ``d2p-rl evaluate --checkpoint`` drives it), and write
     ``episode.<format>``, ``config.yaml`` and ``summary.json`` to ``out``."""
-    from d2p_rl.imitation.policy import CheckpointPolicyFactory  # torch only when a planner drives
+    if checkpoint is not None:
+        from d2p_rl.imitation.policy import CheckpointPolicyFactory  # torch only when a planner drives
 
-    factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble) if checkpoint is not None else POLICIES[cfg.policy]
+        factory, driver = CheckpointPolicyFactory(checkpoint, cfg.ensemble), f"checkpoint {checkpoint}"
+    else:
+        factory, driver = POLICIES[cfg.policy], cfg.policy
     out = Path(out) if out is not None else Path("runs/render")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
@@ -207,7 +210,7 @@ def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path 
             bar.update()
     path = write_video(frames, out / f"episode.{cfg.format}", cfg.fps)
     summary = {"path": str(path), "frames": len(frames), "scenario": env.scenario.name,
-               "policy": f"checkpoint {checkpoint}" if checkpoint is not None else cfg.policy,
+               "policy": driver,
                "routes": {a: {"ds": v.score.ds, "rc": v.score.rc, "is": v.score.infraction_score,
                               "status": v.score.status} for a, v in env.vehicles.items()}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

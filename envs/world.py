@@ -201,19 +201,12 @@ class Route:
         return float(self.cumlen[-1])
 
     def point_at(self, s: float) -> np.ndarray:
-        """World point at arclength ``s`` (clamped to the route).
-
-        Python ``min`` / ``max`` instead of ``np.clip`` on scalars: the same values, and the expert calls
-        this ~180 times per env step (``np.clip`` on a scalar was a fifth of the collection time)."""
-        s = min(max(float(s), 0.0), self.length)
-        i = min(max(int(np.searchsorted(self.cumlen, s, side="right")) - 1, 0), len(self.cumlen) - 2)
-        seg = self.cumlen[i + 1] - self.cumlen[i]
-        frac = (s - self.cumlen[i]) / max(seg, 1e-9)
-        return self.polyline[i] + frac * (self.polyline[i + 1] - self.polyline[i])
+        """World point at arclength ``s`` (clamped to the route): :meth:`points_at` of one value. The hot
+        callers (the expert's path, forecasts and plan rollout) pass all their arclengths at once."""
+        return self.points_at(np.array([s], dtype=np.float64))[0]
 
     def points_at(self, s: np.ndarray) -> np.ndarray:
-        """:meth:`point_at` of every arclength in ``s`` (N,) -> (N, 2), elementwise the same arithmetic
-        (so the same floats)."""
+        """World points at the arclengths ``s`` (N,) -> (N, 2), each clamped to the route."""
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)  # (N,)
         i = np.clip(np.searchsorted(self.cumlen, s, side="right") - 1, 0, len(self.cumlen) - 2)  # (N,)
         seg = self.cumlen[i + 1] - self.cumlen[i]  # (N,)

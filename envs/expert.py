@@ -10,10 +10,13 @@ rule-based autopilot of carla_garage:
    radius of the own path, the expert compares the time windows in which both would occupy the
    conflict zone. If they overlap within ``time_gap`` it yields: a virtual stopped leader
    ``stop_margin`` before the conflict point. Once it can no longer stop before a car's zone it
-   commits. Between connected vehicles the one with the lower lane priority (then the higher index)
-   yields, so two experts never wait for each other; but one that can no longer stop before the zone
-   (it did not yield: a learned planner at its wheel) is yielded to like any other car, so that DAgger
-   labels teach the right of way's holder to avoid a crash rather than to insist on its priority.
+   commits. ``forecast: velocity`` (``expert_cv``) extrapolates every road user along its current velocity
+   instead, which the rasters' ``vx`` / ``vy`` layers show: labels that depend only on what a planner can
+   observe (no routes, no intents), at 1.6 DS less on ``default`` (README, session 17).
+   Between connected vehicles the one with the lower lane priority (then the higher index) yields, so
+   two experts never wait for each other; but one that can no longer stop before the zone (it did not
+   yield: a learned planner at its wheel) is yielded to like any other car, so that DAgger labels teach
+   the right of way's holder to avoid a crash rather than to insist on its priority.
 
 It outputs the same 10 waypoints (0.2 s apart, ego frame) as any planner and drives through the env's
 PID follower, so its score is what a planner can reach.
@@ -27,6 +30,7 @@ import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 
 from d2p_rl import spaces as S
+from d2p_rl.config import check_choice
 from d2p_rl.envs.world import EgoVehicle, VulnerableRoadUser, box_distance, pose_of
 from d2p_rl.geometry import frame_to_world, world_to_frame
 
@@ -51,6 +55,36 @@ class ExpertConfig:
     moving_speed: float = 0.3  # [m/s] slower objects are not forecast, only followed
     lateral_margin: float = 0.5  # [m] clearance kept between the own body and another's footprint
     same_direction: float = 0.7  # cosine above which a road user moves along our path (followed, not yielded to)
+    # how conflicts are forecast (a name in FORECASTS): "route" along each road user's intended path
+    # (privileged), "velocity" along its current velocity (observable)
+    forecast: str = "route"
+
+    def __post_init__(self) -> None:
+        check_choice("expert.forecast", self.forecast, list(FORECASTS))
+
+
+def route_forecast(env, o, times: np.ndarray, ego_name: str | None) -> np.ndarray:
+    """(H, 2) where ``o`` will be at ``times`` [s] at its current speed along its intended path (privileged:
+    the route of a car, the path of a VRU, the route of connected vehicle ``ego_name``)."""
+    speed = max(float(o.speed), 0.0)
+    if isinstance(o, VulnerableRoadUser):
+        return np.array([o._pose_at(min(o.s + speed * t, o.path_length))[0] for t in times])
+    if ego_name is not None:
+        w = env.vehicles[ego_name]
+        return w.route.points_at(w.score.position_s + speed * times)
+    if isinstance(o, ControlledVehicle) and o.route:
+        return np.array(o.predict_trajectory_constant_speed(times)[0])
+    return o.position + times[:, None] * o.velocity
+
+
+def velocity_forecast(env, o, times: np.ndarray, ego_name: str | None) -> np.ndarray:
+    """(H, 2) where ``o`` will be at ``times`` [s] moving on at its current velocity: what its position and
+    velocity (the rasters' ``vx`` / ``vy``) say, without its route or intent."""
+    return o.position + times[:, None] * o.velocity
+
+
+FORECASTS = {"route": route_forecast, "velocity": velocity_forecast}
+"""``ExpertConfig.forecast`` -> f(env, road user, times (H,), connected-vehicle name or None) -> (H, 2)."""
 
 
 def idm_accel(v: float, v0: float, gap: float, dv: float, cfg: ExpertConfig) -> float:
@@ -156,20 +190,6 @@ class ExpertPolicy:
         lane = env.world.road.network.get_lane(v.route.lane_indices[1])
         return lane.priority, -env.vehicle_agents.index(agent)
 
-    @staticmethod
-    def _forecast(env, o, times: np.ndarray, ego_name: str | None) -> np.ndarray:
-        """Where ``o`` will be at ``times`` at its current speed along its intended path (privileged:
-        the route of a car, the path of a VRU, the route of a connected vehicle)."""
-        speed = max(float(o.speed), 0.0)
-        if isinstance(o, VulnerableRoadUser):
-            return np.array([o._pose_at(min(o.s + speed * t, o.path_length))[0] for t in times])
-        if ego_name is not None:
-            w = env.vehicles[ego_name]
-            return w.route.points_at(w.score.position_s + speed * times)
-        if isinstance(o, ControlledVehicle) and o.route:
-            return np.array(o.predict_trajectory_constant_speed(times)[0])
-        return o.position + times[:, None] * o.velocity
-
     def _conflicts(self, env, agent, me, sig, pts, v, others: list) -> list[tuple[float, float, float]]:
         """Virtual stops before conflict zones that another road user will occupy when we would."""
         cfg = self.cfg
@@ -186,7 +206,7 @@ class ExpertPolicy:
                 continue
             yields_to_us = name is not None and self._priority(env, name) < my_priority
             radius = cfg.radius_vru if isinstance(o, VulnerableRoadUser) else cfg.radius_vehicle
-            forecast = self._forecast(env, o, times, ego_names.get(id(o)))  # (H, 2)
+            forecast = FORECASTS[cfg.forecast](env, o, times, ego_names.get(id(o)))  # (H, 2)
             dist = np.linalg.norm(pts[:, None, :] - forecast[None, :, :], axis=-1)  # (K, H)
             hit = dist < radius
             if not hit.any():

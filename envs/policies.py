@@ -59,6 +59,12 @@ def _expert() -> Policy:
     return ExpertPolicy()
 
 
+def _expert_cv() -> Policy:
+    from d2p_rl.envs.expert import ExpertConfig, ExpertPolicy
+
+    return ExpertPolicy(ExpertConfig(forecast="velocity"))
+
+
 def _expert_ego() -> Policy:
     from d2p_rl.envs.expert import EgoViewExpert
 
@@ -69,5 +75,6 @@ POLICIES: dict[str, Callable[[], Policy]] = {
     "idle": IdlePolicy,
     "route": RoutePolicy,
     "expert": _expert,  # privileged: sees every road user (the data-collection teacher)
+    "expert_cv": _expert_cv,  # privileged view, but forecasts others by their velocity, not their routes
     "expert_ego": _expert_ego,  # the expert limited to its own raster: what ego-only information allows
 }

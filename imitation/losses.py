@@ -49,6 +49,32 @@ def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | N
     return (err * weight).sum() / weight.sum().clamp_min(1e-6) / 2.0
 
 
+def multiple_choice_loss(modes: torch.Tensor, logits: torch.Tensor, target: torch.Tensor,
+                         mask: torch.Tensor | None = None, step_weights: Sequence[float] | None = None,
+                         sample_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor,
+                                                                              torch.Tensor]:
+    """Winner-takes-all imitation of K candidate plans (multiple-choice learning; MultiPath, Chai et al. 2019).
+
+    ``modes`` (B, K, T_f, 2), ``logits`` (B, K), ``target`` (B, T_f, 2), ``mask`` (B, T_f). Every sample's
+    best mode is the one nearest the label (mean L1 over its valid, step-weighted waypoints); only that one is
+    regressed, so each mode keeps one way of acting (go, yield) instead of their average, and the scores learn
+    to pick it (cross-entropy against the best mode). Returns the :func:`waypoint_l1` of the best modes, the
+    ``sample_weights``-weighted mean cross-entropy and the best mode indices (B,).
+    """
+    B, K, T, _ = modes.shape
+    err = (modes - target[:, None]).abs().sum(-1)  # (B, K, T)
+    w = modes.new_ones(T) if step_weights is None else modes.new_tensor(list(step_weights))
+    m = modes.new_ones(B, T) if mask is None else mask.to(modes.dtype)
+    weight = (m * w)[:, None]  # (B, 1, T)
+    per_mode = (err * weight).sum(-1) / weight.sum(-1).clamp_min(1e-6)  # (B, K)
+    best = per_mode.detach().argmin(-1)  # (B,)
+    chosen = modes[torch.arange(B, device=modes.device), best]  # (B, T, 2)
+    l1 = waypoint_l1(chosen, target, mask, step_weights, sample_weights)
+    ce = F.cross_entropy(logits.float(), best, reduction="none")  # (B,)
+    sw = ce.new_ones(B) if sample_weights is None else sample_weights.to(ce.dtype)
+    return l1, (ce * sw).sum() / sw.sum().clamp_min(1e-6), best
+
+
 def rsu_critical(contrast_gap: torch.Tensor, rsu_valid: torch.Tensor, threshold: float) -> torch.Tensor:
     """(B,) bool: the samples where the RSU matters, i.e. the contrast policy's plan is at least ``threshold``
     [m] from the label (``contrast_gap`` (B,)) and the RSU message is valid (``rsu_valid`` (B, 1))."""

@@ -51,6 +51,7 @@ from d2p_rl.imitation.losses import (
     fit_maneuver_clusters,
     keyframes,
     lambda_router,
+    multiple_choice_loss,
     router_stats,
     router_supervision,
     rsu_critical,
@@ -93,6 +94,9 @@ class LossConfig:
     # (speed now vs the plan's end speed on either side of keyframe_speed; losses.keyframes). 1 = off.
     keyframe_weight: float = 1.0
     keyframe_speed: float = 0.5  # [m/s] below this a vehicle counts as standing still
+    # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
+    # losses.multiple_choice_loss); unused with one plan
+    mode_weight: float = 0.5
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
     lambda_moe: float = 0.01  # weight of the Switch load-balance loss
@@ -111,6 +115,7 @@ class LossConfig:
         check_range("loss.contrast_threshold", self.contrast_threshold, 0.0)
         check_range("loss.keyframe_weight", self.keyframe_weight, 0.0)
         check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
+        check_range("loss.mode_weight", self.mode_weight, 0.0)
 
 
 @dataclass
@@ -400,8 +405,13 @@ class Objective(nn.Module):
             key = keyframes(obs["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
                             S.POLICY_DT)  # (B,)
             sample_w = _weigh(sample_w, key, cfg.keyframe_weight)
-        l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
-        zero = l1.new_zeros(())
+        zero = out.waypoints.new_zeros(())
+        mode_ce = None
+        if out.modes is None:
+            l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
+        else:
+            l1, mode_ce, _ = multiple_choice_loss(out.modes, out.mode_logits, batch["waypoints"],
+                                                  batch["waypoints_valid"], cfg.step_weights, sample_w)
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
                                 cfg.label_temperature)
         logits = {name: lg.float() for name, lg in out.router_logits.items()}  # bf16 under autocast
@@ -411,6 +421,9 @@ class Objective(nn.Module):
         loss = l1 + lam_router * router / n_tok + cfg.lambda_moe * balance / n_tok
         parts = {"train/l1": l1.detach(), "train/router": (router / n_tok).detach(),
                  "train/balance": (balance / n_tok).detach()}
+        if mode_ce is not None:
+            loss = loss + cfg.mode_weight * mode_ce
+            parts["train/mode_ce"] = mode_ce.detach()
         return loss, parts, out
 
 
@@ -431,7 +444,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
     ``keyframe_speed`` the ADE of the keyframes (:func:`~d2p_rl.imitation.losses.keyframes`) that start from
     standstill and that come to a stop, ``val/ade/keyframe_start`` / ``val/ade/keyframe_stop``."""
     planner.eval()
-    ade_all, fde_all, scen_all, crit_all, key_all = [], [], [], [], []
+    ade_all, fde_all, scen_all, crit_all, key_all, min_ade_all, mode_all = [], [], [], [], [], [], []
     idx_by_tok: dict[str, list[torch.Tensor]] = {}
     logit_by_tok: dict[str, list[torch.Tensor]] = {}
     labels_all = []
@@ -446,6 +459,11 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         ade_all.append(ade.cpu())
         fde_all.append(torch.where(full, fde, torch.full_like(fde, float("nan"))).cpu())
         scen_all.append(batch["scenario"].cpu())
+        if out.modes is not None:  # several candidate plans: the nearest one's ADE and which one drives
+            per_mode = [ade_fde(out.modes[:, k], batch["waypoints"], batch["waypoints_valid"])[0]
+                        for k in range(out.modes.shape[1])]
+            min_ade_all.append(torch.stack(per_mode, -1).min(-1).values.cpu())
+            mode_all.append(out.mode_logits.argmax(-1).cpu())
         if critical_threshold is not None:
             crit_all.append(rsu_critical(batch["contrast_gap"], batch["rsu_valid"], critical_threshold).cpu())
         if keyframe_speed is not None:
@@ -467,6 +485,11 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         m = scen == s
         result[f"val/ade/{names[s]}"] = float(ade[m].mean())
         result[f"val/fde/{names[s]}"] = float(torch.nanmean(fde[m]))
+    if min_ade_all:
+        result["val/ade_min_modes"] = float(torch.cat(min_ade_all).mean())
+        chosen = torch.cat(mode_all)
+        for k in range(int(out.modes.shape[1])):
+            result[f"val/mode_{k}"] = float((chosen == k).float().mean())  # share of samples it drives
     if crit_all:
         crit = torch.cat(crit_all)
         result["val/rsu_critical_samples"] = int(crit.sum())

@@ -160,6 +160,11 @@ class DecoderConfig:
 
     ``positions``: ``learned`` absolute embeddings over S, or ``rotary`` (RoPE in every attention).
     ``ffn_hidden``: SwiGLU hidden width.
+    ``n_modes``: plans read out of every plan token (1 = the paper's single plan). With K > 1 the head
+    returns K candidate plans and a score each (multiple-choice / winner-takes-all regression, as
+    MultiPath: Chai et al., CoRL 2019) and drives the best-scored one, so that a go / yield decision the
+    expert's data splits both ways is a choice between two plans instead of their average (a creeping
+    car in the conflict zone).
     """
 
     n_layers: int = 2
@@ -168,9 +173,11 @@ class DecoderConfig:
     positions: str = "learned"
     rope_theta: float = 10000.0
     norm_eps: float = 1e-5
+    n_modes: int = 1
 
     def __post_init__(self) -> None:
         _positive("DecoderConfig", "n_layers", self.n_layers)
+        _positive("DecoderConfig", "n_modes", self.n_modes)
         _positive("DecoderConfig", "n_heads", self.n_heads)
         _positive("DecoderConfig", "ffn_hidden", self.ffn_hidden)
         _choice("DecoderConfig", "positions", self.positions, POSITION_KINDS)
@@ -284,6 +291,11 @@ class PlannerConfig:
                 raise ValueError(
                     f"PlannerConfig.{name}.n_heads = {heads} must divide d_model = {self.d_model}"
                 )
+        if self.decoder.n_modes > 1 and self.head != "ar":
+            raise ValueError(
+                f"PlannerConfig.decoder.n_modes = {self.decoder.n_modes} needs head = 'ar' (the MLP head "
+                f"plans one mode); head = {self.head!r}"
+            )
         if self.decoder.positions == "rotary" and (self.d_model // self.decoder.n_heads) % 2 != 0:
             raise ValueError(
                 f"PlannerConfig.decoder.positions = 'rotary' needs an even head size; "

@@ -5,8 +5,10 @@ through LLaMA blocks (RMSNorm, SwiGLU, learned or rotary positions) under the hy
 (:func:`~d2p_rl.model.layers.hybrid_mask`): context tokens attend to each other both ways, plan query i
 attends to the context and to plan queries <= i. Invalid context tokens (road tokens when
 ``rsu_valid = 0``) are removed from every row's keys; the target token is always valid, so no row is
-ever fully masked. A linear head maps each plan token to its (x, y) waypoint. The attention mass that
-plan queries put on ego vs road tokens is the paper's adaptive fusion weight, returned as a diagnostic.
+ever fully masked. A linear head maps each plan token to its (x, y) waypoint (with ``n_modes`` K > 1: to K
+waypoints, one per candidate plan, and the last plan token to K scores; the best-scored plan drives). The
+attention mass that plan queries put on ego vs road tokens is the paper's adaptive fusion weight, returned as
+a diagnostic.
 
 Both heads take (context (B, S_c, d), context_mask (B, S_c) bool, token_types (S_c,) long with
 :data:`TARGET` / :data:`EGO` / :data:`ROAD`) and return :class:`HeadOut`.
@@ -27,10 +29,19 @@ TARGET, EGO, ROAD = 0, 1, 2
 
 
 class HeadOut(NamedTuple):
-    """waypoints: (B, T_f, 2); fusion_attention: (B, T_f, 2) attention mass on (ego, road) tokens."""
+    """waypoints: (B, T_f, 2), the plan to drive; fusion_attention: (B, T_f, 2) attention mass on (ego, road)
+    tokens; with several modes also modes (B, K, T_f, 2), every candidate plan, and mode_logits (B, K)."""
 
     waypoints: torch.Tensor
     fusion_attention: torch.Tensor
+    modes: torch.Tensor | None = None
+    mode_logits: torch.Tensor | None = None
+
+
+def select_mode(modes: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """The best-scored plan of every sample: modes (B, K, T_f, 2), logits (B, K) -> (B, T_f, 2)."""
+    best = logits.argmax(-1)  # (B,)
+    return modes[torch.arange(modes.shape[0], device=modes.device), best]  # (B, T_f, 2)
 
 
 def fusion_mass(weights: torch.Tensor, token_types: torch.Tensor) -> torch.Tensor:
@@ -114,7 +125,10 @@ class ARDecoder(nn.Module):
         super().__init__()
         self.plan_queries = nn.Parameter(torch.randn(t_future, d) * 0.02)
         self.transformer = Transformer(cfg, d, n_context + t_future)
-        self.head = nn.Linear(d, 2)
+        self.n_modes = cfg.n_modes
+        self.head = nn.Linear(d, 2 * cfg.n_modes)  # (x, y) of every mode at every plan token
+        # the last plan token has seen the whole plan (hybrid mask): it scores the K candidates
+        self.score = nn.Linear(d, cfg.n_modes) if cfg.n_modes > 1 else None
         self.register_buffer("mask", hybrid_mask(n_context, t_future), persistent=False)
 
     def forward(
@@ -126,8 +140,14 @@ class ARDecoder(nn.Module):
         keys = torch.cat([context_mask, context_mask.new_ones(B, T_f)], dim=1)  # (B, S)
         mask = self.mask[None, None] & keys[:, None, None, :]  # (B, 1, S, S)
         h, weights = self.transformer(x, mask)  # (B, S, d), (B, S, S)
-        waypoints = self.head(h[:, S_c:])  # (B, T_f, 2)
-        return HeadOut(waypoints, fusion_mass(weights[:, S_c:], token_types))
+        fusion = fusion_mass(weights[:, S_c:], token_types)  # (B, T_f, 2)
+        plan = h[:, S_c:]  # (B, T_f, d)
+        if self.score is None:
+            return HeadOut(self.head(plan), fusion)  # (B, T_f, 2)
+        K = self.n_modes
+        modes = self.head(plan).reshape(B, T_f, K, 2).transpose(1, 2)  # (B, K, T_f, 2)
+        logits = self.score(plan[:, -1])  # (B, K)
+        return HeadOut(select_mode(modes, logits), fusion, modes, logits)
 
 
 class MLPHead(nn.Module):

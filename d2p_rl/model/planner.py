@@ -44,6 +44,8 @@ class PlannerOutput:
     - context: (B, S_c, d) tokens entering the head, [target; ego; road] (for a critic to reuse).
     - context_mask: (B, S_c) bool, False for tokens that must be ignored (road tokens when rsu_valid = 0).
     - token_types: (S_c,) long, ``TARGET`` / ``EGO`` / ``ROAD`` (d2p_rl.model.decoder).
+    - modes: (B, K, T_f, 2) [m] every candidate plan of a head with ``decoder.n_modes`` K > 1 (``waypoints``
+      is the best-scored one), else None; mode_logits: (B, K) their scores, else None.
     """
 
     waypoints: torch.Tensor
@@ -53,6 +55,8 @@ class PlannerOutput:
     context: torch.Tensor
     context_mask: torch.Tensor
     token_types: torch.Tensor
+    modes: torch.Tensor | None = None
+    mode_logits: torch.Tensor | None = None
 
 
 class ConditionEmbed(nn.Module):
@@ -116,6 +120,8 @@ class Planner(nn.Module):
             context=context,
             context_mask=mask,
             token_types=types,
+            modes=None if head.modes is None else head.modes * self.waypoint_scale,
+            mode_logits=head.mode_logits,
         )
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:

@@ -15,6 +15,7 @@ from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_stric
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters, keyframes
+from d2p_rl.imitation.policy import planner_from_checkpoint
 from d2p_rl.imitation.train import (
     ImitateConfig,
     Objective,
@@ -50,6 +51,15 @@ def test_tiny_run_writes_checkpoints_and_metrics(data, tmp_path):
         assert key in ckpt, key
     assert ckpt["step"] == summary["steps"] == 3
     assert ckpt["kmeans_centres"].shape[0] == 6
+
+
+def test_a_planner_with_several_plans_trains_and_logs_its_modes(data, tmp_path):
+    imitate(_cfg(max_steps=3, model=["tiny", "modes3"]), out=tmp_path, data=data)
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    for key in ("train/mode_ce", "val/ade_min_modes", "val/mode_0", "val/mode_2"):
+        assert key in header, key
+    planner, _ = planner_from_checkpoint(tmp_path / "best.pt")
+    assert planner.head.n_modes == 3
 
 
 def test_loss_decreases_when_overfitting_a_fixed_batch(data):

@@ -74,7 +74,7 @@ def route_forecast(env, o, times: np.ndarray, ego_name: str | None) -> np.ndarra
         return w.route.points_at(w.score.position_s + speed * times)
     if isinstance(o, ControlledVehicle) and o.route:
         return np.array(o.predict_trajectory_constant_speed(times)[0])
-    return o.position + times[:, None] * o.velocity
+    return velocity_forecast(env, o, times, ego_name)  # no known path: straight on
 
 
 def velocity_forecast(env, o, times: np.ndarray, ego_name: str | None) -> np.ndarray:

@@ -32,18 +32,25 @@ def lambda_router(step: int, lambda_0: float, t_anneal: int) -> float:
     return lambda_0 * max(0.0, 1.0 - step / t_anneal)
 
 
+def _waypoint_weights(pred: torch.Tensor, mask: torch.Tensor | None,
+                      step_weights: Sequence[float] | None) -> torch.Tensor:
+    """(B, T) L1 weight of every waypoint of ``pred`` (B, ..., T, 2): valid (``mask`` (B, T)) times its step
+    weight (``step_weights`` (T,), uniform when None)."""
+    B, T = pred.shape[0], pred.shape[-2]
+    w = pred.new_ones(T) if step_weights is None else pred.new_tensor(list(step_weights))
+    if w.numel() != T:
+        raise ValueError(f"loss.step_weights has {w.numel()} entries; the plan has {T} waypoints")
+    m = pred.new_ones(B, T) if mask is None else mask.to(pred.dtype)
+    return m * w  # (B, T)
+
+
 def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
                 step_weights: Sequence[float] | None = None,
                 sample_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Weighted mean L1 over (x, y) of valid waypoints; ``pred``/``target`` (B, T_f, 2), ``mask`` (B, T_f),
     ``step_weights`` (T_f,) per waypoint, ``sample_weights`` (B,) per sample (e.g. by scenario)."""
-    B, T, _ = pred.shape
     err = (pred - target).abs().sum(-1)  # (B, T)
-    w = pred.new_ones(T) if step_weights is None else pred.new_tensor(list(step_weights))
-    if w.numel() != T:
-        raise ValueError(f"loss.step_weights has {w.numel()} entries; the plan has {T} waypoints")
-    m = pred.new_ones(B, T) if mask is None else mask.to(pred.dtype)
-    weight = m * w  # (B, T)
+    weight = _waypoint_weights(pred, mask, step_weights)  # (B, T)
     if sample_weights is not None:
         weight = weight * sample_weights.to(pred.dtype)[:, None]  # (B, T)
     return (err * weight).sum() / weight.sum().clamp_min(1e-6) / 2.0
@@ -61,11 +68,9 @@ def multiple_choice_loss(modes: torch.Tensor, logits: torch.Tensor, target: torc
     to pick it (cross-entropy against the best mode). Returns the :func:`waypoint_l1` of the best modes, the
     ``sample_weights``-weighted mean cross-entropy and the best mode indices (B,).
     """
-    B, K, T, _ = modes.shape
+    B = modes.shape[0]
     err = (modes - target[:, None]).abs().sum(-1)  # (B, K, T)
-    w = modes.new_ones(T) if step_weights is None else modes.new_tensor(list(step_weights))
-    m = modes.new_ones(B, T) if mask is None else mask.to(modes.dtype)
-    weight = (m * w)[:, None]  # (B, 1, T)
+    weight = _waypoint_weights(modes, mask, step_weights)[:, None]  # (B, 1, T)
     per_mode = (err * weight).sum(-1) / weight.sum(-1).clamp_min(1e-6)  # (B, K)
     best = per_mode.detach().argmin(-1)  # (B,)
     chosen = modes[torch.arange(B, device=modes.device), best]  # (B, T, 2)

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
@@ -463,7 +464,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
             per_mode = [ade_fde(out.modes[:, k], batch["waypoints"], batch["waypoints_valid"])[0]
                         for k in range(out.modes.shape[1])]
             min_ade_all.append(torch.stack(per_mode, -1).min(-1).values.cpu())
-            mode_all.append(out.mode_logits.argmax(-1).cpu())
+            mode_all.append(F.one_hot(out.mode_logits.argmax(-1), out.modes.shape[1]).cpu())  # (B, K)
         if critical_threshold is not None:
             crit_all.append(rsu_critical(batch["contrast_gap"], batch["rsu_valid"], critical_threshold).cpu())
         if keyframe_speed is not None:
@@ -487,9 +488,8 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         result[f"val/fde/{names[s]}"] = float(torch.nanmean(fde[m]))
     if min_ade_all:
         result["val/ade_min_modes"] = float(torch.cat(min_ade_all).mean())
-        chosen = torch.cat(mode_all)
-        for k in range(int(out.modes.shape[1])):
-            result[f"val/mode_{k}"] = float((chosen == k).float().mean())  # share of samples it drives
+        share = torch.cat(mode_all).float().mean(0)  # (K,) share of the samples each mode drives
+        result.update({f"val/mode_{k}": float(v) for k, v in enumerate(share)})
     if crit_all:
         crit = torch.cat(crit_all)
         result["val/rsu_critical_samples"] = int(crit.sum())

@@ -6,17 +6,23 @@ Zhao et al., "Learning Fine-Grained Bimanual Manipulation with Low-Cost Hardware
 newest plan's waypoint ``k``; the fused waypoint is their weighted mean in the world frame. An imitation
 planner's plans jitter from step to step between the modes of the expert's data (go or yield at a conflict),
 and the follower would chase each one; fused, a decision is kept until several plans in a row revise it.
+
+How plans are fused is chosen by name (``EnsembleConfig.fusion``, :data:`FUSIONS`): ``mean``, ACT's weighted
+mean of the waypoints, or ``medoid``, the one recent plan closest to all the others (weighted), which keeps a
+decision for as long as mean fusion does but never drives the average of "go" and "yield", a creep into the
+conflict zone.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from d2p_rl import spaces as S
-from d2p_rl.config import check_range
+from d2p_rl.config import check_choice, check_range
 from d2p_rl.geometry import frame_to_world, world_to_frame
 
 
@@ -32,10 +38,12 @@ class EnsembleConfig:
 
     window: int = 6  # plans fused: the newest and the window - 1 before it (at most T_FUTURE)
     decay: float = 0.2  # [1/step] a plan ``a`` policy steps old weighs exp(-decay * a)
+    fusion: str = "mean"  # how the plans are fused, a name in FUSIONS: "mean" (ACT) or "medoid"
 
     def __post_init__(self) -> None:
         check_range("ensemble.window", self.window, 1, S.T_FUTURE)
         check_range("ensemble.decay", self.decay, 0.0)
+        check_choice("ensemble.fusion", self.fusion, list(FUSIONS))
 
     @property
     def enabled(self) -> bool:
@@ -61,8 +69,38 @@ def ensemble_plans(plans: list[tuple[int, np.ndarray]], decay: float) -> np.ndar
     return acc / weight[:, None]
 
 
+def medoid_plans(plans: list[tuple[int, np.ndarray]], decay: float) -> np.ndarray:
+    """The weighted medoid of world-frame plans ``[(age, (T_f, 2)), ...]`` (the newest first, age 0): the plan
+    ``i`` that minimises ``sum_j exp(-decay * age_j) * d(i, j)``, with ``d`` the mean distance between the two
+    plans' waypoints over the instants every plan still reaches (``plan[k + age]``, as :func:`ensemble_plans`
+    aligns them; one common span, so that no plan looks closer for being compared on fewer, nearer instants).
+    Ties go to the newest plan.
+
+    Unlike the mean it returns a plan the planner made, so a vehicle whose recent plans disagree (go or yield)
+    drives the majority's, not a crawl between them. An older plan reaches ``age`` instants less far; there it
+    continues at its last step (its end velocity).
+    """
+    newest = np.asarray(plans[0][1], dtype=np.float64)  # (T_f, 2)
+    aligned = [(age, np.asarray(p, dtype=np.float64)[age:]) for age, p in plans if len(p) > age]
+    weights = np.array([math.exp(-decay * age) for age, _ in aligned])  # (N,)
+    span = min(len(p) for _, p in aligned)
+    common = np.stack([p[:span] for _, p in aligned])  # (N, span, 2)
+    dist = np.linalg.norm(common[:, None] - common[None, :], axis=-1).mean(-1)  # (N, N)
+    cost = dist @ weights  # (N,) the diagonal is 0
+    chosen = aligned[int(np.argmin(cost))][1]  # (n, 2), n <= T_f
+    n = len(chosen)
+    step = chosen[-1] - chosen[-2] if n >= 2 else newest[-1] - newest[-2]  # (2,) its last step
+    tail = chosen[-1] + np.arange(1, len(newest) - n + 1)[:, None] * step  # (T_f - n, 2)
+    return np.concatenate([chosen, tail])
+
+
+Fusion = Callable[[list[tuple[int, np.ndarray]], float], np.ndarray]
+FUSIONS: dict[str, Fusion] = {"mean": ensemble_plans, "medoid": medoid_plans}
+"""``EnsembleConfig.fusion`` -> the function that fuses ``[(age, plan), ...]`` with the config's ``decay``."""
+
+
 class PlanEnsemble:
-    """Per-vehicle history of world-frame plans, fused by :func:`ensemble_plans` at every policy step."""
+    """Per-vehicle history of world-frame plans, fused by ``FUSIONS[cfg.fusion]`` at every policy step."""
 
     def __init__(self, cfg: EnsembleConfig) -> None:
         self.cfg = cfg
@@ -79,5 +117,5 @@ class PlanEnsemble:
         history.insert(0, (step, frame_to_world(np.asarray(waypoints, dtype=np.float64), pose)))
         del history[self.cfg.window:]
         recent = [(step - s, p) for s, p in history if step - s < len(waypoints)]
-        fused = ensemble_plans(recent, self.cfg.decay)
+        fused = FUSIONS[self.cfg.fusion](recent, self.cfg.decay)
         return world_to_frame(fused, pose).astype(np.float32)

@@ -1,4 +1,5 @@
-"""Temporal ensembling of plans (d2p_rl.imitation.ensemble): the weighted mean per instant, in the world frame."""
+"""Temporal ensembling of plans (d2p_rl.imitation.ensemble): the weighted mean per instant, in the world frame,
+or the weighted medoid plan."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, merge_config
 from d2p_rl.evaluate import EvalConfig, evaluate_policy
 from d2p_rl.geometry import frame_to_world, world_to_frame
-from d2p_rl.imitation.ensemble import EnsembleConfig, PlanEnsemble, ensemble_plans
+from d2p_rl.imitation.ensemble import FUSIONS, EnsembleConfig, PlanEnsemble, ensemble_plans, medoid_plans
 
 T = S.T_FUTURE
 
@@ -48,9 +49,10 @@ def test_weighted_mean_of_the_same_instant():
         np.testing.assert_allclose(out[k], num / den, rtol=1e-12)
 
 
-def test_consistent_plans_are_a_fixed_point():
+@pytest.mark.parametrize("fusion", sorted(FUSIONS))
+def test_consistent_plans_are_a_fixed_point(fusion):
     """A vehicle that drove exactly as its older plans said: fusing them changes nothing."""
-    cfg = EnsembleConfig(window=6, decay=0.2)
+    cfg = EnsembleConfig(window=6, decay=0.2, fusion=fusion)
     ens = PlanEnsemble(cfg)
     speed, heading = 7.0, 0.3
     for step in range(8):
@@ -105,8 +107,49 @@ def test_a_lagging_plan_slows_the_fused_one():
     assert out[-1, 0] == pytest.approx(go[-1, 0], abs=1e-4)
 
 
+def test_medoid_drives_the_majority_plan_not_their_mean():
+    """Recent plans that disagree (go / yield): the medoid is one of them, the majority's, where the mean
+    creeps between the two."""
+    go, stop = _straight(6.0), np.full((T, 2), [0.3, 0.0])
+    stops = [(0, go), (1, stop), (2, stop), (3, go), (4, stop)]
+    out = medoid_plans(stops, decay=0.2)
+    np.testing.assert_allclose(out, stop)  # a standing plan continues standing
+    assert ensemble_plans(stops, decay=0.2)[0, 0] > 0.3 + 0.5  # the mean moves on where the majority stands
+    goes = [(0, go), (1, go), (2, stop), (3, go)]
+    out = medoid_plans(goes, decay=0.2)
+    np.testing.assert_allclose(out, go)  # the aligned older go plan and its tail at its last step are go
+
+
+def test_medoid_is_the_weighted_argmin_over_a_common_span():
+    rng = np.random.default_rng(3)
+    plans = [(age, rng.normal(size=(T, 2)) * 2) for age in (0, 1, 2, 4)]
+    d = 0.3
+    span = T - 4
+    aligned = [p[age:age + span] for age, p in plans]
+    cost = [sum(math.exp(-d * plans[j][0]) * np.linalg.norm(a - b, axis=1).mean() for j, b in enumerate(aligned))
+            for a in aligned]
+    i = int(np.argmin(cost))
+    age, plan = plans[i]
+    out = medoid_plans(plans, decay=d)
+    np.testing.assert_allclose(out[:T - age], plan[age:])
+    step = plan[-1] - plan[-2]
+    np.testing.assert_allclose(out[T - age:], plan[-1] + np.arange(1, age + 1)[:, None] * step)
+    # rigid motions of the world move the result with it
+    c, s_ = math.cos(0.8), math.sin(0.8)
+    R, t = np.array([[c, -s_], [s_, c]]), np.array([4.0, -7.0])
+    moved = medoid_plans([(a, p @ R.T + t) for a, p in plans], decay=d)
+    np.testing.assert_allclose(moved, out @ R.T + t, atol=1e-9)
+
+
+def test_medoid_of_two_plans_is_the_newest():
+    rng = np.random.default_rng(4)
+    p0, p1 = rng.normal(size=(2, T, 2))
+    np.testing.assert_array_equal(medoid_plans([(0, p0)], decay=0.2), p0)
+    np.testing.assert_allclose(medoid_plans([(0, p0), (1, p1)], decay=0.2), p0)
+
+
 @pytest.mark.parametrize("key,value,allowed", [("window", 0, "[1, 10]"), ("window", 11, "[1, 10]"),
-                                               ("decay", -0.1, "[0.0, inf]")])
+                                               ("decay", -0.1, "[0.0, inf]"), ("fusion", "median", "mean, medoid")])
 def test_bad_ensemble_config_names_the_field(key, value, allowed):
     with pytest.raises((ConfigError, ValueError), match=rf"ensemble\.{key}.*{re.escape(allowed)}"):
         merge_config(EvalConfig, {"ensemble": {key: value}}, origin="test")
@@ -118,7 +161,7 @@ def test_evaluate_records_the_ensemble(tiny_checkpoint, tmp_path):
 
     cfg = merge_config(EvalConfig, {"benchmark": "smoke", "ensemble": {"window": 4, "decay": 0.5}}, origin="test")
     summary = evaluate_policy(cfg, CheckpointPolicyFactory(tiny_checkpoint, cfg.ensemble), tmp_path)
-    assert summary["ensemble"] == {"window": 4, "decay": 0.5}
+    assert summary["ensemble"] == {"window": 4, "decay": 0.5, "fusion": "mean"}
     assert summary["n_failed"] == 0
     off = merge_config(EvalConfig, {"benchmark": "smoke", "ensemble": {"window": 1}}, origin="test")
     assert evaluate_policy(off, CheckpointPolicyFactory(tiny_checkpoint, off.ensemble))["ensemble"] is None

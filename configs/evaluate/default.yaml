@@ -15,3 +15,4 @@ channel:
 ensemble:
   window: 6
   decay: 0.2  # [1/step] weight exp(-decay * age) of a plan `age` policy steps old
+  fusion: mean  # or medoid: the recent plan closest to the others (FUSIONS in d2p_rl/imitation/ensemble.py)

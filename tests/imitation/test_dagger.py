@@ -123,7 +123,8 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     assert summary["dagger"]["datasets"] == [str(tmp_path / "data"), str(tmp_path / "dagger_1")]
     manifest = json.loads((tmp_path / "dagger_1" / "manifest.json").read_text())
     assert manifest["config"]["driver"] == str(tmp_path / "round_0" / "best.pt")
-    assert manifest["config"]["driver_ensemble"] == {"window": 3, "decay": 0.5}  # dagger.ensemble reached it
+    # dagger.ensemble reached it
+    assert manifest["config"]["driver_ensemble"] == {"window": 3, "decay": 0.5, "fusion": "mean"}
     r0, final = load_checkpoint(tmp_path / "round_0" / "best.pt"), load_checkpoint(tmp_path / "last.pt")
     assert torch.equal(r0["kmeans_centres"], final["kmeans_centres"])  # the round kept the maneuver clusters
     n_union = len(ExpertDataset(tmp_path / "data")) + len(ExpertDataset(tmp_path / "dagger_1"))

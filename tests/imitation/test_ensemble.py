@@ -117,7 +117,7 @@ def test_medoid_drives_the_majority_plan_not_their_mean():
     assert ensemble_plans(stops, decay=0.2)[0, 0] > 0.3 + 0.5  # the mean moves on where the majority stands
     goes = [(0, go), (1, go), (2, stop), (3, go)]
     out = medoid_plans(goes, decay=0.2)
-    np.testing.assert_allclose(out, go)  # the aligned older go plan and its tail at its last step are go
+    np.testing.assert_allclose(out, go)  # the newest go plan is closest to the other two go plans and the stop
 
 
 def test_medoid_is_the_weighted_argmin_over_a_common_span():

@@ -30,8 +30,8 @@ from d2p_rl.geometry import frame_to_world, world_to_frame
 class EnsembleConfig:
     """Temporal ensembling of a trained planner's plans (module docstring); ``window: 1`` turns it off.
 
-    The defaults were picked on a tuning benchmark of 216 routes (seeds 30000-30011, disjoint from every
-    shipped benchmark, perfect V2X link) with the session-10 imitation planner: window 1 (off) 70.90 DS,
+    The defaults were picked on the tuning benchmark (``--benchmark tune``: 216 routes, seeds 30000-30011,
+    disjoint from the held-out benchmarks; perfect V2X link) with the session-10 planner: window 1 (off) 70.90 DS,
     (3, 0.5) 73.72, (6, 0.5) 74.49, (6, 0.2) 76.83, (6, 0.0) 76.04, (10, 0.2) 75.94, (8, 0.3) 75.36,
     (8, 0.1) 71.70, (3, 1.0) 70.17. On the held-out ``full`` benchmark: 67.32 off, 72.50 on (README).
     Re-checked in session 18 for the keyframe-weighted default planner on the same routes with the shipped link:

@@ -189,7 +189,7 @@ def print_table(summary: dict) -> None:
         print(f"{summary['n_failed']} route(s) failed: see routes.csv")
     if summary.get("ensemble"):
         e = summary["ensemble"]
-        print(f"plans fused over time: window {e['window']}, decay {e['decay']}, fusion {e.get('fusion', 'mean')} "
+        print(f"plans fused over time: window {e['window']}, decay {e['decay']}, fusion {e['fusion']} "
               "(ensemble.window=1 turns it off)")
 
 

@@ -52,22 +52,23 @@ class EnsembleConfig:
         return self.window > 1
 
 
+def _aligned(plans: list[tuple[int, np.ndarray]], decay: float) -> list[tuple[float, np.ndarray]]:
+    """``(exp(-decay * age), plan[age:])`` for every plan ``[(age, (T_f, 2)), ...]`` that still reaches the future:
+    row ``k`` of ``plan[age:]`` predicts the same instant as the newest plan's waypoint ``k``."""
+    return [(math.exp(-decay * age), np.asarray(p, dtype=np.float64)[age:]) for age, p in plans if len(p) > age]
+
+
 def ensemble_plans(plans: list[tuple[int, np.ndarray]], decay: float) -> np.ndarray:
     """Fuse world-frame plans ``[(age, (T_f, 2)), ...]`` (the newest first, age 0) into one (T_f, 2) plan.
 
     Waypoint k of the result is the mean of ``plan[k + age]`` over the plans that reach that far, weighted
     by ``exp(-decay * age)``: every term predicts the same instant, ``(k + 1) * POLICY_DT`` after now.
     """
-    newest = plans[0][1]
-    acc = np.array(newest, dtype=np.float64)  # (T_f, 2)
-    weight = np.ones(len(newest))  # (T_f,)
-    for age, plan in plans[1:]:
-        n = len(plan) - age  # waypoints of an old plan that still lie in the future
-        if n <= 0:
-            continue
-        w = math.exp(-decay * age)
-        acc[:n] += w * plan[age:]
-        weight[:n] += w
+    T = len(plans[0][1])
+    acc, weight = np.zeros((T, 2)), np.zeros(T)  # (T_f, 2), (T_f,)
+    for w, p in _aligned(plans, decay):
+        acc[:len(p)] += w * p
+        weight[:len(p)] += w
     return acc / weight[:, None]
 
 
@@ -82,14 +83,14 @@ def medoid_plans(plans: list[tuple[int, np.ndarray]], decay: float) -> np.ndarra
     drives the majority's, not a crawl between them. An older plan reaches ``age`` instants less far; there it
     continues at its last step (its end velocity).
     """
-    newest = np.asarray(plans[0][1], dtype=np.float64)  # (T_f, 2)
-    aligned = [(age, np.asarray(p, dtype=np.float64)[age:]) for age, p in plans if len(p) > age]
-    weights = np.array([math.exp(-decay * age) for age, _ in aligned])  # (N,)
+    aligned = _aligned(plans, decay)
+    weights = np.array([w for w, _ in aligned])  # (N,)
     span = min(len(p) for _, p in aligned)
     common = np.stack([p[:span] for _, p in aligned])  # (N, span, 2)
     dist = np.linalg.norm(common[:, None] - common[None, :], axis=-1).mean(-1)  # (N, N)
     cost = dist @ weights  # (N,) the diagonal is 0
     chosen = aligned[int(np.argmin(cost))][1]  # (n, 2), n <= T_f
+    newest = aligned[0][1]  # (T_f, 2)
     n = len(chosen)
     step = chosen[-1] - chosen[-2] if n >= 2 else newest[-1] - newest[-2]  # (2,) its last step
     tail = chosen[-1] + np.arange(1, len(newest) - n + 1)[:, None] * step  # (T_f - n, 2)
@@ -118,6 +119,5 @@ class PlanEnsemble:
             history.clear()
         history.insert(0, (step, frame_to_world(np.asarray(waypoints, dtype=np.float64), pose)))
         del history[self.cfg.window:]
-        recent = [(step - s, p) for s, p in history if step - s < len(waypoints)]
-        fused = FUSIONS[self.cfg.fusion](recent, self.cfg.decay)
+        fused = FUSIONS[self.cfg.fusion]([(step - s, p) for s, p in history], self.cfg.decay)  # _aligned drops plans T_f+ steps old
         return world_to_frame(fused, pose).astype(np.float32)

@@ -119,5 +119,6 @@ class PlanEnsemble:
             history.clear()
         history.insert(0, (step, frame_to_world(np.asarray(waypoints, dtype=np.float64), pose)))
         del history[self.cfg.window:]
-        fused = FUSIONS[self.cfg.fusion]([(step - s, p) for s, p in history], self.cfg.decay)  # _aligned drops plans T_f+ steps old
+        # _aligned drops the plans T_f or more steps old
+        fused = FUSIONS[self.cfg.fusion]([(step - s, p) for s, p in history], self.cfg.decay)
         return world_to_frame(fused, pose).astype(np.float32)

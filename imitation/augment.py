@@ -1,7 +1,8 @@
 """Training-time augmentations of the vehicle observation that decide which stream the planner must read.
 
-Two mirror images, each drawn per sample and per optimiser step from ``(seed, step, stream)`` so that a
-resumed or DDP run draws the same masks (:func:`augment_mask`):
+Two mirror images of the streams (and a third on the ego state, below), each drawn per sample and per
+optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws the same masks
+(:func:`augment_mask`):
 
 - RSU dropout (``ImitateConfig.rsu_dropout``): the sample loses its whole road stream (``rsu_valid := 0``),
   so the ego stream must drive on its own.
@@ -14,6 +15,15 @@ resumed or DDP run draws the same masks (:func:`augment_mask`):
   objects drawn there), so the blacked-out samples teach what the test-time occluded cases need. Modality
   dropout of this kind is the standard cure for a multi-sensor model that leans on one input (e.g.
   Neverova et al., ModDrop, 2016).
+
+A third, on the ego state rather than the streams:
+
+- Speed dropout (``ImitateConfig.speed_dropout``): the sample's ``speed`` input reads 0. A planner conditioned
+  on its own speed can copy it (keep standing, keep going: the inertia problem of Codevilla et al., ICCV 2019;
+  ChauffeurNet drops the past motion for the same reason, Bansal et al., 2018); without it the planner must
+  read its motion from the raster history, where the scene shifts frame to frame as the vehicle moves. 0 is
+  also what a standing vehicle reads, so at a standstill the two cases look alike, which is where the copycat
+  planner stays stopped.
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ from d2p_rl.model.warp import pose_to_theta
 
 RSU_DROPOUT_STREAM = 0x52535544  # the random streams of augment_mask, one per augmentation
 EGO_BLACKOUT_STREAM = 0x45474F42
+SPEED_DROPOUT_STREAM = 0x53504544
 
 OBJECT_CHANNELS = ("vehicles", "vrus")  # ego layers a blackout clears to 0
 VELOCITY_CHANNELS = ("vx", "vy")  # ... and sets to the code of "no object" (envs.raster.VELOCITY_ZERO)

@@ -41,7 +41,14 @@ from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
 from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
 from d2p_rl.envs.controller import FOLLOWER_VERSION
-from d2p_rl.imitation.augment import EGO_BLACKOUT_STREAM, RSU_DROPOUT_STREAM, augment_mask, black_out, footprint
+from d2p_rl.imitation.augment import (
+    EGO_BLACKOUT_STREAM,
+    RSU_DROPOUT_STREAM,
+    SPEED_DROPOUT_STREAM,
+    augment_mask,
+    black_out,
+    footprint,
+)
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.ema import WeightAverage
 from d2p_rl.imitation.ensemble import EnsembleConfig
@@ -178,6 +185,10 @@ class ImitateConfig:
     # probability that a training sample whose RSU message stays valid loses the road users and visibility of its
     # own raster inside the RSU's window (imitation/augment.py): the planner must read them from the road stream
     ego_blackout: float = 0.0
+    # probability that a training sample's speed input reads 0 (imitation/augment.py): the planner must also
+    # read its motion from the raster history instead of copying its own speed (the inertia problem of
+    # speed-conditioned imitation, Codevilla et al. 2019; ChauffeurNet's past-motion dropout). 0 = off.
+    speed_dropout: float = 0.0
     # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
     # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)
     ema: float = 0.0
@@ -203,6 +214,7 @@ class ImitateConfig:
         check_choice("precision", self.precision, ["fp32", "bf16", "auto"])
         check_range("rsu_dropout", self.rsu_dropout, 0.0, 1.0)
         check_range("ego_blackout", self.ego_blackout, 0.0, 1.0)
+        check_range("speed_dropout", self.speed_dropout, 0.0, 1.0)
         check_range("ema", self.ema, 0.0, 0.9999)
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
@@ -383,11 +395,13 @@ class Objective(nn.Module):
         self.register_buffer("scenario_weight", scenario_weight, persistent=False)
 
     def forward(self, batch: dict[str, torch.Tensor], lam_router: float, rsu_drop: torch.Tensor | None = None,
-                ego_blackout: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
+                ego_blackout: torch.Tensor | None = None, speed_drop: torch.Tensor | None = None,
+                ) -> tuple[torch.Tensor, dict, Any]:
         """``rsu_drop`` (B,) bool: samples whose RSU stream is removed (``rsu_valid`` := 0, which masks
         every road token exactly), the RSU-dropout augmentation. ``ego_blackout`` (B,) bool: samples whose own
         raster is made occluded inside the RSU window (:func:`~d2p_rl.imitation.augment.black_out`); only
-        those whose RSU message is still valid after ``rsu_drop`` are touched."""
+        those whose RSU message is still valid after ``rsu_drop`` are touched. ``speed_drop`` (B,) bool: samples
+        whose ``speed`` input reads 0 (the loss weights still use the true speed)."""
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         if rsu_drop is not None:
@@ -396,6 +410,8 @@ class Objective(nn.Module):
             valid, pose = rsu_link(obs)  # (B,), (B, 3) zeroed where invalid
             hit = ego_blackout.to(valid.device) & valid  # (B,)
             obs["bev"] = black_out(obs["bev"], footprint(pose) & hit[:, None, None])
+        if speed_drop is not None:
+            obs["speed"] = obs["speed"].masked_fill(speed_drop[:, None].to(obs["speed"].device), 0)
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
         sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
@@ -403,7 +419,7 @@ class Objective(nn.Module):
             critical = rsu_critical(batch["contrast_gap"], obs["rsu_valid"], cfg.contrast_threshold)  # (B,)
             sample_w = _weigh(sample_w, critical, cfg.contrast_weight)
         if cfg.keyframe_weight != 1.0:
-            key = keyframes(obs["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
+            key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
                             S.POLICY_DT)  # (B,)
             sample_w = _weigh(sample_w, key, cfg.keyframe_weight)
         zero = out.waypoints.new_zeros(())
@@ -751,7 +767,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
                 drop = _local_mask(len(b), cfg.rsu_dropout, cfg.seed, step, RSU_DROPOUT_STREAM, rank_slice)
                 blind = _local_mask(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
-                loss, parts, pout = model(batch, lam, drop, blind)
+                slow = _local_mask(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
+                loss, parts, pout = model(batch, lam, drop, blind, slow)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip, foreach=True)

@@ -81,8 +81,9 @@ def test_loss_decreases_when_overfitting_a_fixed_batch(data):
     assert losses[-1] < 0.5 * losses[0]
 
 
-@pytest.mark.parametrize("extra", [{}, {"rsu_dropout": 0.5, "ego_blackout": 0.5, "precision": "bf16",
-                                         "num_workers": 1}], ids=["plain", "dropout-blackout-bf16-loader"])
+@pytest.mark.parametrize("extra", [{}, {"rsu_dropout": 0.5, "ego_blackout": 0.5, "speed_dropout": 0.5,
+                                         "precision": "bf16", "num_workers": 1}],
+                         ids=["plain", "dropout-blackout-bf16-loader"])
 def test_resume_equals_uninterrupted(data, tmp_path, extra):
     imitate(_cfg(max_steps=3, **extra), out=tmp_path / "a", data=data)
     imitate(_cfg(max_steps=6, **extra), out=tmp_path / "a", data=data, resume=tmp_path / "a")
@@ -115,6 +116,44 @@ def test_rsu_dropout_removes_the_road_stream_of_the_dropped_samples_only(data):
     torch.testing.assert_close(out.waypoints[drop], none.waypoints[drop], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out.waypoints[~drop], full.waypoints[~drop], rtol=1e-5, atol=1e-5)
     assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
+
+
+def test_speed_dropout_zeroes_the_speed_of_the_dropped_samples_only(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["speed"] = torch.full_like(batch["speed"], 6.0)  # [m/s] every sample moving, so a drop shows
+    planner = build_planner(load_planner_config("tiny")).eval()
+    obj = Objective(planner, ImitateConfig().loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    drop = torch.tensor([False, True, True, False, True, False])
+    with torch.no_grad():
+        _, _, out = obj(batch, 0.0, None, None, drop)
+        full = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+        still = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
+        still["speed"] = torch.zeros_like(batch["speed"])
+        none = planner(still)
+    torch.testing.assert_close(out.waypoints[drop], none.waypoints[drop], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out.waypoints[~drop], full.waypoints[~drop], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
+    assert torch.equal(batch["speed"], torch.full_like(batch["speed"], 6.0))  # the batch itself is untouched
+
+
+def test_speed_dropout_keeps_the_keyframe_weights_of_the_true_speed(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["speed"] = torch.full_like(batch["speed"], 6.0)  # moving: a dropped speed (0) would look standing
+    planner = build_planner(load_planner_config("tiny")).eval()
+    loss = replace(ImitateConfig().loss, keyframe_weight=3.0)
+    obj = Objective(planner, loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    drop = torch.ones(6, dtype=torch.bool)
+    with torch.no_grad():
+        _, parts, out = obj(batch, 0.0, None, None, drop)
+    key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], loss.keyframe_speed, S.POLICY_DT)
+    key0 = keyframes(torch.zeros_like(batch["speed"]), batch["waypoints"], batch["waypoints_valid"],
+                     loss.keyframe_speed, S.POLICY_DT)
+    assert not torch.equal(key, key0)  # the batch tells the two weightings apart
+    w = 1.0 + 2.0 * key.float()  # (B,)
+    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
+    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
 
 
 def _assert_weighted_l1(planner, loss, batch: dict, w: torch.Tensor, drop: torch.Tensor | None = None,
@@ -322,6 +361,8 @@ def test_bad_config_values_are_named():
         merge_config(ImitateConfig, {"rsu_dropout": 1.5})
     with pytest.raises(ValueError, match="ego_blackout"):
         merge_config(ImitateConfig, {"ego_blackout": -0.1})
+    with pytest.raises(ValueError, match="speed_dropout"):
+        merge_config(ImitateConfig, {"speed_dropout": 2.0})
     with pytest.raises(ValueError, match="num_workers"):
         merge_config(ImitateConfig, {"num_workers": -1})
     assert S.T_FUTURE == 10

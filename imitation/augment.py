@@ -22,8 +22,8 @@ A third, on the ego state rather than the streams:
   on its own speed can copy it (keep standing, keep going: the inertia problem of Codevilla et al., ICCV 2019;
   ChauffeurNet drops the past motion for the same reason, Bansal et al., 2018); without it the planner must
   read its motion from the raster history, where the scene shifts frame to frame as the vehicle moves. 0 is
-  also what a standing vehicle reads, so at a standstill the two cases look alike, which is where the copycat
-  planner stays stopped.
+  also what a standing vehicle reads, so at a standstill the two cases look alike: measured at p = 0.5 and 0.2,
+  the planner learns 0 as "speed unknown" and stands still at junctions far more often (README, session 19).
 """
 
 from __future__ import annotations

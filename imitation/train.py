@@ -187,7 +187,8 @@ class ImitateConfig:
     ego_blackout: float = 0.0
     # probability that a training sample's speed input reads 0 (imitation/augment.py): the planner must also
     # read its motion from the raster history instead of copying its own speed (the inertia problem of
-    # speed-conditioned imitation, Codevilla et al. 2019; ChauffeurNet's past-motion dropout). 0 = off.
+    # speed-conditioned imitation, Codevilla et al. 2019; ChauffeurNet's past-motion dropout). 0 = off
+    # (0.5 and 0.2 drove 14-17 DS worse, standing still: README, session 19).
     speed_dropout: float = 0.0
     # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
     # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)

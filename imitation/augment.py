@@ -55,6 +55,12 @@ def augment_mask(n: int, p: float, seed: int, step: int, stream: int) -> np.ndar
     return np.random.default_rng([seed, step, stream]).random(n) < p
 
 
+def zero_where(x: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
+    """``x`` (B, ...) with the samples of ``hit`` (B,) bool set to 0 (RSU dropout on ``rsu_valid``, speed
+    dropout on ``speed``). Returns a new tensor."""
+    return x.masked_fill(hit.to(x.device).reshape(-1, *[1] * (x.dim() - 1)), 0)
+
+
 def footprint(pose: torch.Tensor, src: RasterGrid = S.RSU_GRID, dst: RasterGrid = S.EGO_GRID) -> torch.Tensor:
     """(B, H, W) bool: the cells of the ``dst`` grid whose centres lie inside the ``src`` window, for ``pose``
     (B, 3) the src frame's (x, y, yaw) in the dst frame (``rsu_pose``; the convention of

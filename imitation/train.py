@@ -48,6 +48,7 @@ from d2p_rl.imitation.augment import (
     augment_mask,
     black_out,
     footprint,
+    zero_where,
 )
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.ema import WeightAverage
@@ -406,13 +407,13 @@ class Objective(nn.Module):
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         if rsu_drop is not None:
-            obs["rsu_valid"] = obs["rsu_valid"].masked_fill(rsu_drop[:, None].to(obs["rsu_valid"].device), 0)
+            obs["rsu_valid"] = zero_where(obs["rsu_valid"], rsu_drop)
         if ego_blackout is not None:
             valid, pose = rsu_link(obs)  # (B,), (B, 3) zeroed where invalid
             hit = ego_blackout.to(valid.device) & valid  # (B,)
             obs["bev"] = black_out(obs["bev"], footprint(pose) & hit[:, None, None])
         if speed_drop is not None:
-            obs["speed"] = obs["speed"].masked_fill(speed_drop[:, None].to(obs["speed"].device), 0)
+            obs["speed"] = zero_where(obs["speed"], speed_drop)
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
         sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
@@ -768,8 +769,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
                 drop = _local_mask(len(b), cfg.rsu_dropout, cfg.seed, step, RSU_DROPOUT_STREAM, rank_slice)
                 blind = _local_mask(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
-                slow = _local_mask(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
-                loss, parts, pout = model(batch, lam, drop, blind, slow)
+                no_speed = _local_mask(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
+                loss, parts, pout = model(batch, lam, drop, blind, no_speed)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip, foreach=True)

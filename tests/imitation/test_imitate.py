@@ -100,40 +100,36 @@ def test_resume_equals_uninterrupted(data, tmp_path, extra):
         assert any(not torch.allclose(b["model"][k], c["model"][k]) for k in b["model"])
 
 
-def test_rsu_dropout_removes_the_road_stream_of_the_dropped_samples_only(data):
-    ds = ExpertDataset(data, min_future=10)
-    batch = collate([ds[i] for i in range(6)])
-    batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
+def _assert_dropout_zeroes(batch: dict, key: str, drop: torch.Tensor, **masks: torch.Tensor) -> None:
+    """The objective's plans under the augmentation ``masks`` equal the planner's with ``batch[key]`` zeroed on
+    the samples of ``drop`` and the planner's own on the others, and the drop changes those plans."""
     planner = build_planner(load_planner_config("tiny")).eval()
     obj = Objective(planner, ImitateConfig().loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
-    drop = torch.tensor([True, False, True, False, False, True])
     with torch.no_grad():
-        _, _, out = obj(batch, 0.0, drop)
+        _, _, out = obj(batch, 0.0, **masks)
         full = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
         dropped = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
-        dropped["rsu_valid"] = torch.zeros_like(batch["rsu_valid"])
+        dropped[key] = torch.zeros_like(batch[key])
         none = planner(dropped)
     torch.testing.assert_close(out.waypoints[drop], none.waypoints[drop], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out.waypoints[~drop], full.waypoints[~drop], rtol=1e-5, atol=1e-5)
     assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
 
 
+def test_rsu_dropout_removes_the_road_stream_of_the_dropped_samples_only(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
+    drop = torch.tensor([True, False, True, False, False, True])
+    _assert_dropout_zeroes(batch, "rsu_valid", drop, rsu_drop=drop)
+
+
 def test_speed_dropout_zeroes_the_speed_of_the_dropped_samples_only(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(6)])
     batch["speed"] = torch.full_like(batch["speed"], 6.0)  # [m/s] every sample moving, so a drop shows
-    planner = build_planner(load_planner_config("tiny")).eval()
-    obj = Objective(planner, ImitateConfig().loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
     drop = torch.tensor([False, True, True, False, True, False])
-    with torch.no_grad():
-        _, _, out = obj(batch, 0.0, None, None, drop)
-        full = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
-        still = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
-        still["speed"] = torch.zeros_like(batch["speed"])
-        none = planner(still)
-    torch.testing.assert_close(out.waypoints[drop], none.waypoints[drop], rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(out.waypoints[~drop], full.waypoints[~drop], rtol=1e-5, atol=1e-5)
-    assert not torch.allclose(out.waypoints[drop], full.waypoints[drop], atol=1e-4)
+    _assert_dropout_zeroes(batch, "speed", drop, speed_drop=drop)
     assert torch.equal(batch["speed"], torch.full_like(batch["speed"], 6.0))  # the batch itself is untouched
 
 
@@ -143,27 +139,23 @@ def test_speed_dropout_keeps_the_keyframe_weights_of_the_true_speed(data):
     batch["speed"] = torch.full_like(batch["speed"], 6.0)  # moving: a dropped speed (0) would look standing
     planner = build_planner(load_planner_config("tiny")).eval()
     loss = replace(ImitateConfig().loss, keyframe_weight=3.0)
-    obj = Objective(planner, loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
-    drop = torch.ones(6, dtype=torch.bool)
-    with torch.no_grad():
-        _, parts, out = obj(batch, 0.0, None, None, drop)
     key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], loss.keyframe_speed, S.POLICY_DT)
     key0 = keyframes(torch.zeros_like(batch["speed"]), batch["waypoints"], batch["waypoints_valid"],
                      loss.keyframe_speed, S.POLICY_DT)
     assert not torch.equal(key, key0)  # the batch tells the two weightings apart
-    w = 1.0 + 2.0 * key.float()  # (B,)
-    per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
-    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+    _assert_weighted_l1(planner, loss, batch, 1.0 + 2.0 * key.float(), speed_drop=torch.ones(6, dtype=torch.bool))
 
 
 def _assert_weighted_l1(planner, loss, batch: dict, w: torch.Tensor, drop: torch.Tensor | None = None,
-                        scenario_weight: torch.Tensor | None = None) -> None:
+                        scenario_weight: torch.Tensor | None = None, speed_drop: torch.Tensor | None = None,
+                        ) -> None:
     """The objective's L1 under ``loss`` is the ``w``-weighted mean of the per-sample L1, the default loss's the
     plain mean (every waypoint of ``batch`` valid)."""
     args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
     with torch.no_grad():
-        _, parts, out = Objective(planner, loss, *args, scenario_weight=scenario_weight)(batch, 0.0, drop)
-        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0, drop)
+        _, parts, out = Objective(planner, loss, *args, scenario_weight=scenario_weight)(batch, 0.0, drop,
+                                                                                        speed_drop=speed_drop)
+        _, plain, _ = Objective(planner, ImitateConfig().loss, *args)(batch, 0.0, drop, speed_drop=speed_drop)
     per_sample = (out.waypoints - batch["waypoints"]).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
     torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(plain["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from d2p_rl.config import CheckpointError, ConfigError, load_config
+from d2p_rl.runtime import tune_allocator
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.parse_args([args.command, "-h"])
         return 2
     try:
+        tune_allocator()
         run_command(name, args.config, args.overrides, args.out, **_flag_values(commands[name], args))
     except ConfigError as err:
         print(f"d2p-rl {name}: config error: {err}", file=sys.stderr)

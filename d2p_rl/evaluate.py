@@ -138,9 +138,13 @@ def run_route(job: dict) -> list[dict]:
 
 
 def _worker_init() -> None:
-    """One intra-op thread per worker process: the workers already use the cores."""
+    """One intra-op thread per worker process: the workers already use the cores; the allocator as in
+    the parent (a spawned process starts with glibc's defaults)."""
     import torch
 
+    from d2p_rl.runtime import tune_allocator
+
+    tune_allocator()
     torch.set_num_threads(1)
 
 

@@ -60,6 +60,7 @@ from d2p_rl.imitation.dataset import (
     load_manifest,
 )
 from d2p_rl.imitation.ensemble import EnsembleConfig
+from d2p_rl.runtime import tune_allocator
 
 MAX_LATENCY_MS = ChannelConfig().max_latency_ms
 LABELS = ("plan", "future")
@@ -588,6 +589,7 @@ def _collect_episode(cfg: CollectConfig, root: Path, index: int) -> dict:
 
 
 def _worker_init() -> None:
+    tune_allocator()  # as in the parent: a spawned process starts with glibc's defaults
     torch.set_num_threads(1)  # one env (and DAgger planner) per core
 
 

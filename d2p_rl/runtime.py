@@ -1,0 +1,68 @@
+"""Process-level tuning that changes how fast the code runs, never what it computes.
+
+glibc's allocator gives the top of its heap back to the kernel whenever more than ``M_TRIM_THRESHOLD``
+(128 KiB to 64 MiB, adapted at run time) lies free there. A training step of the planner allocates and frees
+a few hundred MB of activations, so every step shrinks the heap and the next one grows it again, page by
+page: on the 2-core CPU box the default training step spent a third of its time in the kernel (1.6 M minor
+page faults in 20 steps of ``d2p-rl bench planner``). Keeping ``M_TOP_PAD`` bytes at the top of the heap
+when trimming removes that churn: 207-216 -> 327-353 training samples/s at batch 64, peak RSS 759 -> 770 MB
+(README, session 20). The pad is address space, not memory: pages are only resident once a step has used
+them, and the heap never keeps more than it held at its peak.
+
+``D2P_RL_MALLOC=system`` leaves the allocator as it is (to measure the difference); a ``MALLOC_TOP_PAD_``
+or ``GLIBC_TUNABLES`` of the user's own is respected. Elsewhere than glibc (macOS, musl, Windows) nothing
+is done.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+from d2p_rl.config import ConfigError
+
+M_TOP_PAD = -2  # mallopt parameter number (glibc malloc.h)
+DEFAULT_TOP_PAD = 1 << 30  # [bytes] kept at the heap top when trimming; 256 MiB already suffices at batch 64
+
+ALLOCATOR_MODES = ("tuned", "system")  # D2P_RL_MALLOC: tuned (default) or glibc's own behaviour
+
+_tuned = False
+
+
+def _glibc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        libc = ctypes.CDLL(name)
+    except OSError:
+        return None
+    return libc if hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallopt") else None
+
+
+def tune_allocator(top_pad: int = DEFAULT_TOP_PAD) -> bool:
+    """Keep ``top_pad`` bytes at the top of glibc's heap when it trims; returns whether it was set.
+
+    Called once per process by the CLI and by the worker processes it spawns (evaluation, collection,
+    fine-tuning envs); calling it again is a no-op. Results are bit-identical either way: only where the
+    allocator takes memory from changes.
+    """
+    global _tuned
+    mode = os.environ.get("D2P_RL_MALLOC", "tuned")
+    if mode not in ALLOCATOR_MODES:
+        raise ConfigError(f"environment variable D2P_RL_MALLOC={mode!r}: allowed values are "
+                          f"{', '.join(map(repr, ALLOCATOR_MODES))}")
+    if mode == "system":
+        return False
+    if _tuned:
+        return True
+    if "MALLOC_TOP_PAD_" in os.environ or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", ""):
+        return False
+    if top_pad <= 0:
+        raise ValueError(f"tune_allocator: top_pad must be > 0 bytes, got {top_pad}")
+    libc = _glibc()
+    if libc is None:
+        return False
+    _tuned = bool(libc.mallopt(ctypes.c_int(M_TOP_PAD), ctypes.c_int(min(top_pad, 2**31 - 1))))
+    return _tuned

@@ -9,9 +9,13 @@ when trimming removes that churn: 207-216 -> 327-353 training samples/s at batch
 (README, session 20). The pad is address space, not memory: pages are only resident once a step has used
 them, and the heap never keeps more than it held at its peak.
 
-``D2P_RL_MALLOC=system`` leaves the allocator as it is (to measure the difference); a ``MALLOC_TOP_PAD_``
-or ``GLIBC_TUNABLES`` of the user's own is respected. Elsewhere than glibc (macOS, musl, Windows) nothing
-is done.
+Requests of 32 MiB and more get their own mapping (``M_MMAP_THRESHOLD``), so long-lived data such as an
+in-memory dataset loaded between DAgger rounds does not take the free top of the heap and push the next
+steps' activations out to fresh mappings (the pad alone: 328 samples/s before the first round, 240 after).
+
+``D2P_RL_MALLOC=system`` leaves the allocator as it is (to measure the difference); the user's own
+``MALLOC_TOP_PAD_`` / ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES`` are
+respected. Elsewhere than glibc (macOS, musl, Windows) nothing is done.
 """
 
 from __future__ import annotations
@@ -22,9 +26,14 @@ import os
 
 from d2p_rl.config import ConfigError
 
-M_TOP_PAD = -2  # mallopt parameter number (glibc malloc.h)
+M_TOP_PAD, M_MMAP_THRESHOLD = -2, -3  # mallopt parameter numbers (glibc malloc.h)
 DEFAULT_TOP_PAD = 1 << 30  # [bytes] kept at the heap top when trimming; 256 MiB already suffices at batch 64
+# [bytes] requests at least this large get their own mapping (glibc's maximum on 64-bit): long-lived data
+# (an in-memory dataset) stays out of the heap instead of taking its free top, and a step's activations keep
+# coming from the heap when it has to grow (with a fixed pad glibc no longer raises the 128 KiB default itself)
+MMAP_THRESHOLD = 32 << 20
 
+USER_SETTINGS = ("MALLOC_TOP_PAD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")  # glibc's own variables
 ALLOCATOR_MODES = ("tuned", "system")  # D2P_RL_MALLOC: tuned (default) or glibc's own behaviour
 
 _tuned = False
@@ -57,12 +66,13 @@ def tune_allocator(top_pad: int = DEFAULT_TOP_PAD) -> bool:
         return False
     if _tuned:
         return True
-    if "MALLOC_TOP_PAD_" in os.environ or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", ""):
+    if any(k in os.environ for k in USER_SETTINGS) or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", ""):
         return False
     if top_pad <= 0:
         raise ValueError(f"tune_allocator: top_pad must be > 0 bytes, got {top_pad}")
     libc = _glibc()
     if libc is None:
         return False
-    _tuned = bool(libc.mallopt(ctypes.c_int(M_TOP_PAD), ctypes.c_int(min(top_pad, 2**31 - 1))))
+    _tuned = bool(libc.mallopt(ctypes.c_int(M_MMAP_THRESHOLD), ctypes.c_int(MMAP_THRESHOLD))) and \
+        bool(libc.mallopt(ctypes.c_int(M_TOP_PAD), ctypes.c_int(min(top_pad, 2**31 - 1))))
     return _tuned

@@ -10,6 +10,7 @@ import sys
 import pytest
 
 from d2p_rl.cli import main
+from d2p_rl.runtime import USER_SETTINGS
 
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
@@ -35,10 +36,16 @@ print(int(tuned), libc.mallinfo2().arena)
 """
 
 
+def _run(code: str, *args: str, **env: str) -> list[str]:
+    """``code`` in a fresh interpreter with none of the allocator variables set but ``env``; its stdout words."""
+    clean = {k: v for k, v in os.environ.items() if k != "D2P_RL_MALLOC" and k not in USER_SETTINGS
+             and k != "GLIBC_TUNABLES"}
+    return subprocess.run([sys.executable, "-c", code, *args], env={**clean, **env}, capture_output=True, text=True,
+                          check=True).stdout.split()
+
+
 def _probe(**env: str) -> tuple[bool, int]:
-    clean = {k: v for k, v in os.environ.items() if k not in ("D2P_RL_MALLOC", "MALLOC_TOP_PAD_", "GLIBC_TUNABLES")}
-    out = subprocess.run([sys.executable, "-c", _PROBE], env={**clean, **env}, capture_output=True, text=True,
-                         check=True).stdout.split()
+    out = _run(_PROBE, **env)
     return bool(int(out[0])), int(out[1])
 
 
@@ -51,6 +58,51 @@ def test_tuned_heap_keeps_freed_memory_and_system_gives_it_back():
     assert not tuned and kept < 8 << 20  # glibc's default trims the heap top back to the kernel
     tuned, _ = _probe(MALLOC_TOP_PAD_="0")  # the user's own setting wins
     assert not tuned
+
+
+# A long-lived allocation takes all but 16 MiB of the heap's free top (as an in-memory dataset loaded between
+# DAgger rounds can); then three passes of "training steps" allocate, touch and free 10 blocks of 8 MiB. Prints
+# the minor page faults of the last pass (0 when the steps' memory is reused). "pad_only" is the pad without the
+# mmap threshold: the blocks no longer fit in the top and every pass maps them afresh.
+_CHURN = """
+import ctypes, ctypes.util, resource, sys
+libc = ctypes.CDLL(ctypes.util.find_library("c"))
+if sys.argv[1] == "pad_only":
+    assert libc.mallopt(-2, 1 << 30)
+else:
+    from d2p_rl.runtime import tune_allocator
+    assert tune_allocator()
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+libc.mallinfo2.restype = Info
+def step():
+    blocks = [libc.malloc(8 << 20) for _ in range(10)]
+    for b in blocks:
+        ctypes.memset(b, 1, 8 << 20)
+    for b in reversed(blocks):
+        libc.free(b)
+step()
+kept = libc.malloc(libc.mallinfo2().keepcost - (16 << 20))
+for _ in range(3):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    step()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+"""
+
+
+@pytest.mark.skipif(not GLIBC or not hasattr(ctypes.CDLL(ctypes.util.find_library("c")), "mallinfo2"),
+                    reason="glibc >= 2.33 only (mallopt / mallinfo2)")
+def test_tuned_steps_reuse_their_memory_after_a_long_lived_allocation():
+    def faults(mode: str) -> int:
+        return int(_run(_CHURN, mode)[0])
+
+    pages = 10 * (8 << 20) // 4096  # what one pass touches
+    assert faults("tuned") < 0.02 * pages
+    assert faults("pad_only") > 0.5 * pages  # the construction does push the blocks out of the heap
 
 
 def test_bad_allocator_mode_is_refused_naming_the_variable(monkeypatch, capsys):

@@ -87,11 +87,13 @@ def rsu_critical(contrast_gap: torch.Tensor, rsu_valid: torch.Tensor, threshold:
 
 
 def keyframes(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor, still_speed: float,
-              dt: float) -> torch.Tensor:
+              dt: float, speed_change: float = 0.0) -> torch.Tensor:
     """(B,) bool: the samples where the expert's plan changes the vehicle's motion state, i.e. it starts from
     standstill (``speed`` (B, 1) < ``still_speed`` [m/s], plan ending at >= ``still_speed``) or comes to a stop
     (moving now, plan ending below it). The plan's end speed is its last step ``|w_T - w_{T-1}| / dt``; samples
-    with a missing waypoint (``valid`` (B, T) not all set) are never keyframes.
+    with a missing waypoint (``valid`` (B, T) not all set) are never keyframes. ``speed_change`` [m/s] > 0
+    also counts the plans whose end speed differs from the speed now by at least that much (braking for or
+    speeding up after a conflict without stopping or starting).
 
     These are the frames a planner that copies its own motion (the copycat problem of imitation from
     observation histories, Wen et al. 2020; keyframe weighting, Wen et al. 2021) gets wrong: standing still
@@ -100,7 +102,10 @@ def keyframes(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor,
     end_speed = (waypoints[:, -1] - waypoints[:, -2]).norm(dim=-1) / dt  # (B,)
     moving_now = speed[:, 0] >= still_speed  # (B,)
     moving_end = end_speed >= still_speed  # (B,)
-    return valid.all(-1) & (moving_now != moving_end)
+    change = moving_now != moving_end  # (B,)
+    if speed_change > 0:
+        change = change | ((end_speed - speed[:, 0]).abs() >= speed_change)
+    return valid.all(-1) & change
 
 
 def balance_loss(logits: torch.Tensor, top_k: int) -> torch.Tensor:

@@ -103,6 +103,9 @@ class LossConfig:
     # (speed now vs the plan's end speed on either side of keyframe_speed; losses.keyframes). 1 = off.
     keyframe_weight: float = 1.0
     keyframe_speed: float = 0.5  # [m/s] below this a vehicle counts as standing still
+    # [m/s] > 0: a plan whose end speed differs from the speed now by at least this much is a keyframe too
+    # (braking for a conflict or speeding up after it while moving); 0 = starts and stops only
+    keyframe_speed_change: float = 0.0
     # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
     # losses.multiple_choice_loss); unused with one plan
     mode_weight: float = 0.5
@@ -124,6 +127,7 @@ class LossConfig:
         check_range("loss.contrast_threshold", self.contrast_threshold, 0.0)
         check_range("loss.keyframe_weight", self.keyframe_weight, 0.0)
         check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
+        check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
         check_range("loss.mode_weight", self.mode_weight, 0.0)
 
 
@@ -422,7 +426,7 @@ class Objective(nn.Module):
             sample_w = _weigh(sample_w, critical, cfg.contrast_weight)
         if cfg.keyframe_weight != 1.0:
             key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
-                            S.POLICY_DT)  # (B,)
+                            S.POLICY_DT, cfg.keyframe_speed_change)  # (B,)
             sample_w = _weigh(sample_w, key, cfg.keyframe_weight)
         zero = out.waypoints.new_zeros(())
         mode_ce = None

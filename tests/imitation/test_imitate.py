@@ -236,6 +236,22 @@ def test_keyframes_are_starts_from_standstill_and_stops_with_a_complete_plan():
     assert key.tolist() == [True, True, False, False, False, True, True]
 
 
+def test_keyframes_with_a_speed_change_add_the_plans_that_brake_or_speed_up_while_moving():
+    # (speed now, plan): brake 8 -> 4, speed up 4 -> 7, cruise 6 -> 5, start, stand, brake 8 -> 4 with a
+    # missing waypoint; the end speed is the last step's (linspace from the first speed to the last)
+    speed = torch.tensor([[8.0], [4.0], [6.0], [0.0], [0.0], [8.0]])
+    wp = torch.stack([_motion(8.0, 4.0), _motion(4.0, 7.0), _motion(6.0, 5.0), _motion(0.5, 3.0),
+                      _motion(0.0, 0.0), _motion(8.0, 4.0)])
+    valid = torch.ones(6, S.T_FUTURE, dtype=torch.bool)
+    valid[5, 3] = False
+    off = keyframes(speed, wp, valid, still_speed=0.5, dt=S.POLICY_DT)
+    assert off.tolist() == [False, False, False, True, False, False]  # 0 = starts and stops only
+    on = keyframes(speed, wp, valid, still_speed=0.5, dt=S.POLICY_DT, speed_change=2.0)
+    assert on.tolist() == [True, True, False, True, False, False]
+    assert keyframes(speed, wp, valid, 0.5, S.POLICY_DT, speed_change=3.5).tolist() == [True, False, False, True,
+                                                                                        False, False]
+
+
 def test_keyframe_weight_weights_the_starts_and_stops(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(4)])
@@ -249,6 +265,12 @@ def test_keyframe_weight_weights_the_starts_and_stops(data):
         merge_config(ImitateConfig, overrides=["loss.keyframe_weight=-1"])
     with pytest.raises(ValueError, match="loss.keyframe_speed"):
         merge_config(ImitateConfig, overrides=["loss.keyframe_speed=-0.5"])
+    # with a speed change the cruise 5 -> 5 stays 1, a brake 5 -> 2 now weighs 3 too
+    batch["waypoints"][2] = _motion(5.0, 2.0)
+    _assert_weighted_l1(planner, replace(loss, keyframe_speed_change=2.0), batch, torch.tensor([3.0, 3.0, 3.0, 1.0]))
+    _assert_weighted_l1(planner, loss, batch, torch.tensor([3.0, 3.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="loss.keyframe_speed_change"):
+        merge_config(ImitateConfig, overrides=["loss.keyframe_speed_change=-1"])
 
 
 def test_validation_reports_the_ade_of_the_start_and_stop_keyframes(data):

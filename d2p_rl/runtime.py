@@ -51,7 +51,8 @@ def _glibc() -> ctypes.CDLL | None:
 
 
 def tune_allocator(top_pad: int = DEFAULT_TOP_PAD) -> bool:
-    """Keep ``top_pad`` bytes at the top of glibc's heap when it trims; returns whether it was set.
+    """Keep ``top_pad`` bytes at the top of glibc's heap when it trims and give requests of ``MMAP_THRESHOLD``
+    bytes and more their own mapping; returns whether glibc took both.
 
     Called once per process by the CLI and by the worker processes it spawns (evaluation, collection,
     fine-tuning envs); calling it again is a no-op. Results are bit-identical either way: only where the

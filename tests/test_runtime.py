@@ -16,10 +16,8 @@ GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 # 1024 blocks of 64 KiB (below glibc's 128 KiB mmap threshold: they come from the heap), all freed; then
 # mallinfo2().arena = bytes the heap still holds from the kernel
-_PROBE = """
-import ctypes, ctypes.util, sys
-from d2p_rl.runtime import tune_allocator
-tuned = tune_allocator()
+_LIBC = """
+import ctypes, ctypes.util, resource, sys
 libc = ctypes.CDLL(ctypes.util.find_library("c"))
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = [ctypes.c_void_p]
@@ -28,6 +26,11 @@ class Info(ctypes.Structure):
                 ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
                  "keepcost")]
 libc.mallinfo2.restype = Info
+"""
+
+_PROBE = _LIBC + """
+from d2p_rl.runtime import tune_allocator
+tuned = tune_allocator()
 blocks = [libc.malloc(64 << 10) for _ in range(1024)]
 ctypes.memset(blocks[-1], 1, 64 << 10)
 for b in reversed(blocks):
@@ -64,21 +67,12 @@ def test_tuned_heap_keeps_freed_memory_and_system_gives_it_back():
 # DAgger rounds can); then three passes of "training steps" allocate, touch and free 10 blocks of 8 MiB. Prints
 # the minor page faults of the last pass (0 when the steps' memory is reused). "pad_only" is the pad without the
 # mmap threshold: the blocks no longer fit in the top and every pass maps them afresh.
-_CHURN = """
-import ctypes, ctypes.util, resource, sys
-libc = ctypes.CDLL(ctypes.util.find_library("c"))
+_CHURN = _LIBC + """
 if sys.argv[1] == "pad_only":
     assert libc.mallopt(-2, 1 << 30)
 else:
     from d2p_rl.runtime import tune_allocator
     assert tune_allocator()
-libc.malloc.restype = ctypes.c_void_p
-libc.free.argtypes = [ctypes.c_void_p]
-class Info(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in
-                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
-                 "keepcost")]
-libc.mallinfo2.restype = Info
 def step():
     blocks = [libc.malloc(8 << 20) for _ in range(10)]
     for b in blocks:

@@ -36,6 +36,7 @@ from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
 from d2p_rl.imitation.ensemble import EnsembleConfig
+from d2p_rl.runtime import worker_init
 
 STATUS_NAMES = {v: k for k, v in STATUS.items()}
 
@@ -137,17 +138,6 @@ def run_route(job: dict) -> list[dict]:
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
 
 
-def _worker_init() -> None:
-    """One intra-op thread per worker process: the workers already use the cores; the allocator as in
-    the parent (a spawned process starts with glibc's defaults)."""
-    import torch
-
-    from d2p_rl.runtime import tune_allocator
-
-    tune_allocator()
-    torch.set_num_threads(1)
-
-
 def summarise(rows: list[dict]) -> dict:
     """Leaderboard aggregation overall and per scenario, plus infractions per km."""
     ok = [r for r in rows if r["status"] != "failed"]
@@ -215,7 +205,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     t0 = time.perf_counter()
     with tqdm(total=len(jobs), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
         if cfg.workers > 1:
-            with mp.get_context("spawn").Pool(cfg.workers, initializer=_worker_init) as pool:
+            with mp.get_context("spawn").Pool(cfg.workers, initializer=worker_init) as pool:
                 for r in pool.imap(run_route, jobs):
                     rows += r
                     bar.update()

@@ -27,7 +27,7 @@ import os
 from d2p_rl.config import ConfigError
 
 M_TOP_PAD, M_MMAP_THRESHOLD = -2, -3  # mallopt parameter numbers (glibc malloc.h)
-DEFAULT_TOP_PAD = 1 << 30  # [bytes] kept at the heap top when trimming; 256 MiB already suffices at batch 64
+TOP_PAD = 1 << 30  # [bytes] kept at the heap top when trimming; 256 MiB already suffices at batch 64
 # [bytes] requests at least this large get their own mapping (glibc's maximum on 64-bit): long-lived data
 # (an in-memory dataset) stays out of the heap instead of taking its free top, and a step's activations keep
 # coming from the heap when it has to grow (with a fixed pad glibc no longer raises the 128 KiB default itself)
@@ -50,11 +50,11 @@ def _glibc() -> ctypes.CDLL | None:
     return libc if hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallopt") else None
 
 
-def tune_allocator(top_pad: int = DEFAULT_TOP_PAD) -> bool:
-    """Keep ``top_pad`` bytes at the top of glibc's heap when it trims and give requests of ``MMAP_THRESHOLD``
+def tune_allocator() -> bool:
+    """Keep ``TOP_PAD`` bytes at the top of glibc's heap when it trims and give requests of ``MMAP_THRESHOLD``
     bytes and more their own mapping; returns whether glibc took both.
 
-    Called once per process by the CLI and by the worker processes it spawns (evaluation, collection,
+    Called once per process by the CLI and by the worker processes it spawns (:func:`worker_init`, the
     fine-tuning envs); calling it again is a no-op. Results are bit-identical either way: only where the
     allocator takes memory from changes.
     """
@@ -69,11 +69,18 @@ def tune_allocator(top_pad: int = DEFAULT_TOP_PAD) -> bool:
         return True
     if any(k in os.environ for k in USER_SETTINGS) or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", ""):
         return False
-    if top_pad <= 0:
-        raise ValueError(f"tune_allocator: top_pad must be > 0 bytes, got {top_pad}")
     libc = _glibc()
     if libc is None:
         return False
     _tuned = bool(libc.mallopt(ctypes.c_int(M_MMAP_THRESHOLD), ctypes.c_int(MMAP_THRESHOLD))) and \
-        bool(libc.mallopt(ctypes.c_int(M_TOP_PAD), ctypes.c_int(min(top_pad, 2**31 - 1))))
+        bool(libc.mallopt(ctypes.c_int(M_TOP_PAD), ctypes.c_int(TOP_PAD)))
     return _tuned
+
+
+def worker_init() -> None:
+    """Initializer of the spawned evaluation and collection workers: the allocator as in the parent (a spawned
+    process starts with glibc's defaults) and one intra-op thread each, since the workers already use the cores."""
+    import torch
+
+    tune_allocator()
+    torch.set_num_threads(1)

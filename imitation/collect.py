@@ -60,7 +60,7 @@ from d2p_rl.imitation.dataset import (
     load_manifest,
 )
 from d2p_rl.imitation.ensemble import EnsembleConfig
-from d2p_rl.runtime import tune_allocator
+from d2p_rl.runtime import worker_init
 
 MAX_LATENCY_MS = ChannelConfig().max_latency_ms
 LABELS = ("plan", "future")
@@ -588,11 +588,6 @@ def _collect_episode(cfg: CollectConfig, root: Path, index: int) -> dict:
     return write_episode(root, rollout_episode(cfg, index))
 
 
-def _worker_init() -> None:
-    tune_allocator()  # as in the parent: a spawned process starts with glibc's defaults
-    torch.set_num_threads(1)  # one env (and DAgger planner) per core
-
-
 def _collected(cfg: CollectConfig, root: Path, todo: list[int]) -> Iterator[dict]:
     """The metadata of episodes ``todo`` as each is written: here in order, or by ``cfg.workers`` spawned
     processes in completion order. Stopping early (Ctrl-C) cancels the episodes not started; each written
@@ -602,7 +597,7 @@ def _collected(cfg: CollectConfig, root: Path, todo: list[int]) -> Iterator[dict
             yield _collect_episode(cfg, root, i)
         return
     pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=mp.get_context("spawn"),
-                               initializer=_worker_init)
+                               initializer=worker_init)  # one env (and DAgger planner) per core
     try:
         futures = [pool.submit(_collect_episode, cfg, root, i) for i in todo]
         for future in as_completed(futures):

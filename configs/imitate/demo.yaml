@@ -13,6 +13,7 @@ optim:
 loss:
   router_anneal_steps: 100
   keyframe_weight: 3.0  # as the default config
+  keyframe_speed_change: 3.0  # [m/s]
 eval_config: default
 eval_benchmark: default
 eval_workers: 2

@@ -1,8 +1,8 @@
 # The D2P planner (configs/model/default.yaml) trained by imitation on the default expert dataset
 # (configs/collect/default.yaml, collected first unless --data is given), then evaluated in closed loop.
-# Aimed at <= 30 minutes on the 2-core CPU, dataset included: measured 29.1 min from nothing on the AVX2-only box
-# (fp32, ~280 training samples/s with the allocator tuned, d2p_rl/runtime.py; 39.7 min before it: README
-# session 20), 25-29 min on one with native bf16 (sessions 8-9).
+# Aimed at <= 30 minutes on the 2-core CPU, dataset included: measured 29.6 min from nothing on the AVX2-only box
+# (fp32, ~280-300 training samples/s with the allocator tuned, d2p_rl/runtime.py: README session 21; 29.1 min
+# before keyframe_speed_change, 39.7 min before the allocator), 25-29 min on one with native bf16 (sessions 8-9).
 model: [default]
 data: default
 epochs: 4

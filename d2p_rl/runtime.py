@@ -54,8 +54,8 @@ def tune_allocator() -> bool:
     """Keep ``TOP_PAD`` bytes at the top of glibc's heap when it trims and give requests of ``MMAP_THRESHOLD``
     bytes and more their own mapping; returns whether glibc took both.
 
-    Called once per process by the CLI and by the worker processes it spawns (:func:`worker_init`, the
-    fine-tuning envs); calling it again is a no-op. Results are bit-identical either way: only where the
+    Called once per process by the CLI and by the worker processes it spawns (:func:`worker_init`); calling it
+    again is a no-op. Results are bit-identical either way: only where the
     allocator takes memory from changes.
     """
     global _tuned
@@ -77,10 +77,12 @@ def tune_allocator() -> bool:
     return _tuned
 
 
-def worker_init() -> None:
-    """Initializer of the spawned evaluation and collection workers: the allocator as in the parent (a spawned
-    process starts with glibc's defaults) and one intra-op thread each, since the workers already use the cores."""
+def worker_init(threads: int = 1) -> None:
+    """Set up a process the CLI spawns (evaluation and collection pool workers, fine-tuning env workers): the
+    allocator as in the parent (a spawned process starts with glibc's defaults) and ``threads`` intra-op threads
+    (one by default, since the workers already use the cores; 0 leaves torch's own choice)."""
     import torch
 
     tune_allocator()
-    torch.set_num_threads(1)
+    if threads:
+        torch.set_num_threads(threads)

@@ -29,7 +29,7 @@ from d2p_rl.finetune.features import GROUP, PlannerFeatures, PlannerSplit, freez
 from d2p_rl.finetune.modules import NOISE_KEY
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig
-from d2p_rl.runtime import tune_allocator
+from d2p_rl.runtime import worker_init
 
 
 class SeededPettingZooWrapper(PettingZooWrapper):
@@ -111,9 +111,7 @@ class EnvFactory:
     def __call__(self) -> TransformedEnv:
         from d2p_rl.envs import parallel_env
 
-        tune_allocator()  # in a collector worker process too (spawned: glibc's defaults otherwise)
-        if self.threads:
-            torch.set_num_threads(self.threads)
+        worker_init(self.threads)  # in a collector worker process too
         planner = build_planner(merge_config(PlannerConfig, self.model_config, origin="finetune env: model_config"))
         planner.load_state_dict(self.model_state)
         planner.eval()

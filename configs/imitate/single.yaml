@@ -21,8 +21,7 @@ loss:
   # starts from standstill and stops (losses.keyframes, ~17 % of the samples) weigh 3x: the copycat
   # planner otherwise stays stopped and brakes late (README, session 14: full +9.29 / +1.78 over 2 seeds)
   keyframe_weight: 3.0
-  # plans that brake or speed up by >= 3 m/s (~32 % of the samples with the starts and stops) are keyframes
-  # too (README, session 21: full +1.86 / +7.57 paired over seeds 0 / 1, default +1.95 / +4.82)
+  # as default.yaml: plans that brake or speed up by >= 3 m/s are keyframes too (measured for D2P, README session 21)
   keyframe_speed_change: 3.0  # [m/s]
 eval_config: default
 eval_benchmark: default

@@ -15,6 +15,14 @@ optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws 
   objects drawn there), so the blacked-out samples teach what the test-time occluded cases need. Modality
   dropout of this kind is the standard cure for a multi-sensor model that leans on one input (e.g.
   Neverova et al., ModDrop, 2016).
+- Ego shadow (``ImitateConfig.shadow``, :func:`shadow_regions`): the region-sized version of the blackout.
+  One road user the vehicle sees inside the RSU window (with its trail over the history frames) is put in
+  the shadow of an unseen occluder: every cell of the vehicle's raster behind it, within its bearing span
+  from the sensor, loses its road users and visibility, as line-of-sight occlusion looks in the env
+  (``envs.raster``: cells behind an occluder). The rest of the raster stays, so the planner keeps driving
+  from its own stream and has to take that one road user, which the expert's label still reacts to, from
+  the road stream. The whole-window blackout hides ~86 % of the object pixels of a sample and drove 14 DS
+  worse (README, session 15); a real occlusion hides one object and what is behind it.
 
 A third, on the ego state rather than the streams:
 
@@ -28,11 +36,15 @@ A third, on the ego state rather than the streams:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 
 from d2p_rl import spaces as S
+from d2p_rl.config import check_range
 from d2p_rl.envs.raster import VELOCITY_ZERO
 from d2p_rl.geometry import RasterGrid
 from d2p_rl.model.warp import pose_to_theta
@@ -40,6 +52,7 @@ from d2p_rl.model.warp import pose_to_theta
 RSU_DROPOUT_STREAM = 0x52535544  # the random streams of augment_mask, one per augmentation
 EGO_BLACKOUT_STREAM = 0x45474F42
 SPEED_DROPOUT_STREAM = 0x53504544
+EGO_SHADOW_STREAM = 0x53484457
 
 OBJECT_CHANNELS = ("vehicles", "vrus")  # ego layers a blackout clears to 0
 VELOCITY_CHANNELS = ("vx", "vy")  # ... and sets to the code of "no object" (envs.raster.VELOCITY_ZERO)
@@ -49,10 +62,23 @@ _HIDDEN = torch.tensor([c in OBJECT_CHANNELS + VELOCITY_CHANNELS + HIDDEN_CHANNE
 _FILL = torch.tensor([VELOCITY_ZERO if c in VELOCITY_CHANNELS else 0 for c in S.EGO_CHANNELS], dtype=torch.uint8)
 
 
+def augment_draw(n: int, seed: int, step: int, stream: int) -> np.ndarray:
+    """(n,) uniform [0, 1) draws of global step ``step`` for ``stream``'s augmentation; seeded by
+    (seed, step, stream) so a resumed (or DDP) run draws the same values."""
+    return np.random.default_rng([seed, step, stream]).random(n)
+
+
 def augment_mask(n: int, p: float, seed: int, step: int, stream: int) -> np.ndarray:
     """(n,) bool: the samples of global step ``step`` that ``stream``'s augmentation hits with probability
-    ``p``; seeded by (seed, step, stream) so a resumed run draws the same masks."""
-    return np.random.default_rng([seed, step, stream]).random(n) < p
+    ``p`` (:func:`augment_draw` < p)."""
+    return augment_draw(n, seed, step, stream) < p
+
+
+def augment_pick(n: int, p: float, seed: int, step: int, stream: int) -> np.ndarray:
+    """(n,) float: for the samples :func:`augment_mask` hits, a uniform [0, 1) value independent of being hit
+    (the draw / p), which picks among a sample's candidates (:func:`shadow_regions`); NaN for the others."""
+    u = augment_draw(n, seed, step, stream)
+    return np.where(u < p, u / max(p, 1e-12), np.nan)
 
 
 def zero_where(x: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
@@ -77,3 +103,74 @@ def black_out(bev: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
     Returns a new tensor."""
     hide = region[:, None, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, 1, C, H, W)
     return torch.where(hide, _FILL.to(bev.device)[:, None, None], bev)  # (B, T, C, H, W)
+
+
+@dataclass
+class ShadowConfig:
+    """The ego-shadow augmentation (:func:`shadow_regions`)."""
+
+    p: float = 0.0  # probability that a training sample whose RSU message is valid gets a shadow; 0 = off
+    margin: float = 1.0  # [m] the shadow starts this far in front of the road user and reaches this far beside it
+    min_range: float = 3.0  # [m] road users nearer the sensor are never shadowed (no occluder fits in between)
+    max_half_angle: float = 0.6  # [rad] road users (with trail) wider than this from the sensor are not shadowed
+    trail_dilation: int = 2  # [cells] object pixels of the history frames this close join one road user
+
+    def __post_init__(self) -> None:
+        check_range("shadow.p", self.p, 0.0, 1.0)
+        check_range("shadow.margin", self.margin, 0.0)
+        check_range("shadow.min_range", self.min_range, 0.0)
+        check_range("shadow.max_half_angle", self.max_half_angle, 0.0, float(np.pi))
+        check_range("shadow.trail_dilation", self.trail_dilation, 0)
+
+
+def _polar(grid: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) range [m] and bearing [rad] of every cell centre of ``grid`` from its frame's origin (the sensor)."""
+    xy = grid.cell_centres()  # (H, W, 2)
+    return np.hypot(xy[..., 0], xy[..., 1]), np.arctan2(xy[..., 1], xy[..., 0])
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, cfg: ShadowConfig,
+                   grid: RasterGrid = S.EGO_GRID) -> torch.Tensor:
+    """(B, H, W) bool: for each sample with a finite ``pick`` (B,) in [0, 1), the shadow of one of the road users
+    its rasters ``bev`` (B, T, C, H, W) show inside ``window`` (B, H, W) bool (the RSU footprint), chosen as
+    candidate ``floor(pick * n_candidates)``; False everywhere for the others and where no road user qualifies.
+
+    A road user is a connected blob of object pixels (``vehicles`` or ``vrus``) in any history frame, joined
+    across frames by ``cfg.trail_dilation`` cells, so its shadow hides it in every frame. Its shadow: the cells
+    at range >= (its nearest pixel's range - ``margin``) whose bearing lies within its bearing span widened by
+    ``margin`` at that range: what an occluder just in front of it hides from the sensor at the frame's origin.
+    Blobs nearer than ``min_range`` or wider than ``max_half_angle`` are not candidates. Pure numpy on the CPU
+    (scipy's connected components); the batch's device is kept."""
+    B, T, C, H, W = bev.shape
+    rng_m, bearing = _polar(grid)
+    objects = [S.EGO_CHANNELS.index(c) for c in OBJECT_CHANNELS]
+    occ = (bev[:, :, objects] > 0).any(2).any(1).cpu().numpy() & window.cpu().numpy()  # (B, H, W)
+    picks = pick.detach().cpu().double().numpy()
+    out = np.zeros((B, H, W), dtype=bool)
+    joint = ndimage.generate_binary_structure(2, 2)  # 8-connected
+    for b in np.flatnonzero(np.isfinite(picks)):
+        if not occ[b].any():
+            continue
+        joined = ndimage.binary_dilation(occ[b], joint, cfg.trail_dilation) if cfg.trail_dilation else occ[b]
+        labels, n = ndimage.label(joined, joint)  # (H, W) road user of every joined cell, 0 = none
+        cells = np.flatnonzero(occ[b])  # object pixels (flat)
+        lab = labels.reshape(-1)[cells] - 1  # (P,) their road user, 0..n-1
+        r, phi = rng_m.reshape(-1)[cells], bearing.reshape(-1)[cells]  # (P,)
+        r_min = np.full(n, np.inf)
+        np.minimum.at(r_min, lab, r)  # (n,) nearest pixel of each road user
+        centre = np.arctan2(np.bincount(lab, np.sin(phi), n), np.bincount(lab, np.cos(phi), n))  # circular mean
+        half = np.zeros(n)
+        np.maximum.at(half, lab, np.abs(wrap_angle(phi - centre[lab])))
+        half += grid.res / (2 * np.maximum(r_min, 1e-6))  # + half a cell
+        ok = np.flatnonzero((r_min >= cfg.min_range) & (half <= cfg.max_half_angle))  # candidates
+        if len(ok) == 0:
+            continue
+        k = ok[min(int(picks[b] * len(ok)), len(ok) - 1)]
+        width = half[k] + np.arctan2(cfg.margin, r_min[k])
+        out[b] = (rng_m >= r_min[k] - cfg.margin) & (np.abs(wrap_angle(bearing - centre[k])) <= width)
+    return torch.from_numpy(out).to(bev.device)

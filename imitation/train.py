@@ -43,11 +43,15 @@ from d2p_rl.config import ConfigError, check_choice, check_range, load_config, t
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.augment import (
     EGO_BLACKOUT_STREAM,
+    EGO_SHADOW_STREAM,
     RSU_DROPOUT_STREAM,
     SPEED_DROPOUT_STREAM,
+    ShadowConfig,
     augment_mask,
+    augment_pick,
     black_out,
     footprint,
+    shadow_regions,
     zero_where,
 )
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
@@ -190,6 +194,9 @@ class ImitateConfig:
     # probability that a training sample whose RSU message stays valid loses the road users and visibility of its
     # own raster inside the RSU's window (imitation/augment.py): the planner must read them from the road stream
     ego_blackout: float = 0.0
+    # the region-sized blackout (imitation/augment.py): with probability shadow.p a sample whose RSU message
+    # stays valid loses one road user the RSU also sees, and what lies behind it, from its own raster
+    shadow: ShadowConfig = field(default_factory=ShadowConfig)
     # probability that a training sample's speed input reads 0 (imitation/augment.py): the planner must also
     # read its motion from the raster history instead of copying its own speed (the inertia problem of
     # speed-conditioned imitation, Codevilla et al. 2019; ChauffeurNet's past-motion dropout). 0 = off
@@ -391,9 +398,11 @@ class Objective(nn.Module):
     """The planner plus the imitation losses, so that DDP wraps one module and one forward."""
 
     def __init__(self, planner: nn.Module, cfg: LossConfig, centres: torch.Tensor, scale: torch.Tensor,
-                 top_k: dict[str, int], precision: str = "fp32", scenario_weight: torch.Tensor | None = None) -> None:
+                 top_k: dict[str, int], precision: str = "fp32", scenario_weight: torch.Tensor | None = None,
+                 shadow: ShadowConfig | None = None) -> None:
         super().__init__()
         self.planner, self.cfg, self.top_k = planner, cfg, top_k
+        self.shadow = shadow or ShadowConfig()
         self.bf16 = precision == "bf16"
         self.register_buffer("centres", centres)
         self.register_buffer("scale", scale)
@@ -402,12 +411,14 @@ class Objective(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor], lam_router: float, rsu_drop: torch.Tensor | None = None,
                 ego_blackout: torch.Tensor | None = None, speed_drop: torch.Tensor | None = None,
-                ) -> tuple[torch.Tensor, dict, Any]:
+                shadow_pick: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
         """``rsu_drop`` (B,) bool: samples whose RSU stream is removed (``rsu_valid`` := 0, which masks
         every road token exactly), the RSU-dropout augmentation. ``ego_blackout`` (B,) bool: samples whose own
         raster is made occluded inside the RSU window (:func:`~d2p_rl.imitation.augment.black_out`); only
         those whose RSU message is still valid after ``rsu_drop`` are touched. ``speed_drop`` (B,) bool: samples
-        whose ``speed`` input reads 0 (the loss weights still use the true speed)."""
+        whose ``speed`` input reads 0 (the loss weights still use the true speed). ``shadow_pick`` (B,) float:
+        finite for the samples that get an ego shadow (:func:`~d2p_rl.imitation.augment.shadow_regions`, which
+        road user it picks), NaN for the others; only samples whose RSU message is still valid are touched."""
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         if rsu_drop is not None:
@@ -416,6 +427,13 @@ class Objective(nn.Module):
             valid, pose = rsu_link(obs)  # (B,), (B, 3) zeroed where invalid
             hit = ego_blackout.to(valid.device) & valid  # (B,)
             obs["bev"] = black_out(obs["bev"], footprint(pose) & hit[:, None, None])
+        shadowed = None
+        if shadow_pick is not None:
+            valid, pose = rsu_link(obs)  # (B,), (B, 3)
+            pick = shadow_pick.to(valid.device).masked_fill(~valid, float("nan"))  # (B,)
+            region = shadow_regions(obs["bev"], footprint(pose), pick, self.shadow)  # (B, H, W)
+            obs["bev"] = black_out(obs["bev"], region)
+            shadowed = region.flatten(1).any(1).float().mean()
         if speed_drop is not None:
             obs["speed"] = zero_where(obs["speed"], speed_drop)
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
@@ -447,6 +465,8 @@ class Objective(nn.Module):
         if mode_ce is not None:
             loss = loss + cfg.mode_weight * mode_ce
             parts["train/mode_ce"] = mode_ce.detach()
+        if shadowed is not None:
+            parts["augment/shadowed"] = shadowed  # share of the batch's samples that got a shadow
         return loss, parts, out
 
 
@@ -683,6 +703,9 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     if cfg.ego_blackout > 0 and mcfg.fusion == "none":
         raise ConfigError(f"ego_blackout={cfg.ego_blackout} hides road users the road stream would show, but the "
                           f"model ({' + '.join(cfg.model)}) has fusion='none' (no road stream); set ego_blackout=0")
+    if cfg.shadow.p > 0 and mcfg.fusion == "none":
+        raise ConfigError(f"shadow.p={cfg.shadow.p} hides a road user the road stream would show, but the "
+                          f"model ({' + '.join(cfg.model)}) has fusion='none' (no road stream); set shadow.p=0")
     planner = build_planner(mcfg).to(device)
     start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
     ckpt = load_checkpoint(out / "last.pt") if resume else None
@@ -706,7 +729,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
     precision = resolve_precision(cfg.precision, device)
-    objective = Objective(planner, cfg.loss, centres, scale, top_k, precision, scenario_weight).to(device)
+    objective = Objective(planner, cfg.loss, centres, scale, top_k, precision, scenario_weight,
+                          cfg.shadow).to(device)
     model: nn.Module = objective
     if ddp.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
@@ -774,7 +798,9 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 drop = _local_mask(len(b), cfg.rsu_dropout, cfg.seed, step, RSU_DROPOUT_STREAM, rank_slice)
                 blind = _local_mask(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
                 no_speed = _local_mask(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
-                loss, parts, pout = model(batch, lam, drop, blind, no_speed)
+                shade = (torch.from_numpy(augment_pick(len(b), cfg.shadow.p, cfg.seed, step, EGO_SHADOW_STREAM)
+                                          [rank_slice]) if cfg.shadow.p > 0 else None)
+                loss, parts, pout = model(batch, lam, drop, blind, no_speed, shade)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip, foreach=True)

@@ -1,4 +1,5 @@
-"""Training augmentations: seeded masks, the RSU window in the ego grid, the ego blackout and its use in training."""
+"""Training augmentations: seeded masks, the RSU window in the ego grid, the ego blackout, the ego shadow and their
+use in training."""
 
 import math
 
@@ -10,10 +11,14 @@ from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, merge_config
 from d2p_rl.imitation.augment import (
     EGO_BLACKOUT_STREAM,
+    EGO_SHADOW_STREAM,
     RSU_DROPOUT_STREAM,
+    ShadowConfig,
     augment_mask,
+    augment_pick,
     black_out,
     footprint,
+    shadow_regions,
 )
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.train import ImitateConfig, Objective, imitate
@@ -106,3 +111,120 @@ def test_ego_blackout_needs_a_road_stream(data, tmp_path):
                                        "eval_benchmark": ""})
     with pytest.raises(ConfigError, match="ego_blackout.*fusion='none'"):
         imitate(cfg, out=tmp_path, data=data)
+
+
+# ego shadow -------------------------------------------------------------------------------------------------
+G = S.EGO_GRID
+VEH, VRU = S.EGO_CHANNELS.index("vehicles"), S.EGO_CHANNELS.index("vrus")
+
+
+def _cell(x: float, y: float) -> tuple[int, int]:
+    """Row, column of the ego-grid cell holding frame point (x, y) [m]."""
+    r, c = np.round(G.to_pixel(np.array([x, y]))).astype(int)
+    return int(r), int(c)
+
+
+def _scene(B: int = 1) -> torch.Tensor:
+    """(B, T, C, H, W) rasters: a pedestrian 15 m ahead walking left over the history frames, a car box 12 m
+    ahead-right, and a cyclist 2 m to the left (too near to shadow)."""
+    T, C, (H, W) = S.T_HIST, len(S.EGO_CHANNELS), G.shape
+    bev = torch.zeros(B, T, C, H, W, dtype=torch.uint8)
+    for t in range(T):
+        bev[:, t, VRU][(slice(None), *_cell(15.0, -1.0 + 0.5 * t))] = 255
+        bev[:, t, VRU][(slice(None), *_cell(0.0, 2.0))] = 255
+    r, c = _cell(12.0, -10.0)
+    bev[:, :, VEH, r - 3:r + 3, c - 2:c + 2] = 255
+    return bev
+
+
+def _polar():
+    xy = torch.from_numpy(G.cell_centres())  # (H, W, 2)
+    return xy.norm(dim=-1), torch.atan2(xy[..., 1], xy[..., 0])
+
+
+def test_shadow_hides_one_road_user_in_every_frame_and_what_lies_behind_it():
+    bev = _scene(2)
+    window = torch.ones(2, *G.shape, dtype=torch.bool)
+    cfg = ShadowConfig(p=1.0)
+    region = shadow_regions(bev, window, torch.tensor([0.1, 0.9]), cfg)  # (2, H, W)
+    rng, bearing = _polar()
+    ped = (bev[0, :, VRU] > 0).any(0) & (rng > cfg.min_range)  # the pedestrian's trail
+    car = (bev[0, :, VEH] > 0).any(0)
+    # the two candidates (the near cyclist is not one), one per pick, each hidden in every frame, the other not
+    shadows = {"ped": ped, "car": car}
+    got = [name for b in range(2) for name, m in shadows.items() if region[b][m].all()]
+    assert sorted(got) == ["car", "ped"], got
+    for b in range(2):
+        other = car if got[b] == "ped" else ped
+        assert not region[b][other].any()
+        out = black_out(bev[b:b + 1], region[b:b + 1])[0]
+        assert out[:, VRU if got[b] == "ped" else VEH][:, shadows[got[b]]].eq(0).all()  # gone in every frame
+        # a wedge from the sensor: every cell farther out on a hidden cell's bearing is hidden, nothing nearer
+        # than the road user minus the margin is
+        r_min = rng[shadows[got[b]]].min()
+        assert not region[b][rng < r_min - cfg.margin - 1e-6].any()
+        far = region[b] & (rng > 25.0)
+        assert far.any()
+        phis = bearing[region[b] & (rng > r_min + 2.0)]
+        lo, hi = phis.min(), phis.max()
+        assert region[b][(rng > r_min + 2.0) & (bearing > lo + 0.02) & (bearing < hi - 0.02)].all()
+    # the near cyclist is never a candidate, whatever the pick
+    r, c = _cell(0.0, 2.0)
+    assert not shadow_regions(bev, window, torch.tensor([0.0, 0.999]), cfg)[:, r, c].any()
+
+
+def test_shadow_only_where_the_rsu_sees_and_the_sample_is_picked():
+    bev = _scene(3)
+    window = torch.ones(3, *G.shape, dtype=torch.bool)
+    window[1] = False  # the RSU sees nothing of sample 1's raster: nothing to shadow
+    region = shadow_regions(bev, window, torch.tensor([0.5, 0.5, float("nan")]), ShadowConfig(p=1.0))
+    assert region[0].any() and not region[1].any() and not region[2].any()
+    # a road user wider than max_half_angle (seen from the sensor) is no candidate
+    narrow = ShadowConfig(p=1.0, max_half_angle=0.12)
+    wide = shadow_regions(bev[:1], window[:1], torch.tensor([0.0]), narrow)
+    ped = (bev[0, :, VRU] > 0).any(0) & (_polar()[0] > 3.0)
+    assert wide[0][ped].all()  # the pedestrian (narrow) is the only candidate left; the car box is too wide
+    assert not shadow_regions(bev[:1], window[:1], torch.tensor([0.0]), ShadowConfig(p=1.0, max_half_angle=0.0)).any()
+
+
+def test_augment_pick_hits_the_mask_and_picks_uniformly():
+    pick = augment_pick(20000, 0.4, seed=3, step=7, stream=EGO_SHADOW_STREAM)
+    hit = np.isfinite(pick)
+    assert np.array_equal(hit, augment_mask(20000, 0.4, seed=3, step=7, stream=EGO_SHADOW_STREAM))
+    assert ((pick[hit] >= 0) & (pick[hit] < 1)).all()
+    assert abs(pick[hit].mean() - 0.5) < 0.01 and abs((pick[hit] < 0.25).mean() - 0.25) < 0.015
+
+
+def test_objective_shadows_the_picked_samples_whose_rsu_is_valid(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
+    batch["rsu_pose"] = torch.zeros(6, 3)  # the RSU window covers the whole ego raster
+    batch["bev"] = torch.maximum(batch["bev"], _scene(6))  # road users to shadow in every sample
+    torch.manual_seed(0)
+    planner = build_planner(load_planner_config("tiny")).eval()
+    seen = []
+    planner.register_forward_pre_hook(lambda module, args: seen.append(args[0]["bev"].clone()))
+    cfg = ShadowConfig(p=0.5)
+    obj = Objective(planner, ImitateConfig().loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3}, shadow=cfg)
+    drop = torch.tensor([False, True, False, False, False, False])
+    pick = torch.tensor([0.2, 0.2, float("nan"), 0.7, float("nan"), 0.99])  # sample 1: RSU dropped, left alone
+    with torch.no_grad():
+        _, parts, _ = obj(batch, 0.0, drop, shadow_pick=pick)
+    hit = torch.tensor([True, False, False, True, False, True])
+    window = torch.ones(6, *G.shape, dtype=torch.bool)
+    expect = black_out(batch["bev"], shadow_regions(batch["bev"], window, pick.masked_fill(drop, float("nan")), cfg))
+    assert torch.equal(seen[0], expect)
+    assert torch.equal(seen[0][~hit], batch["bev"][~hit]) and all(not torch.equal(seen[0][i], batch["bev"][i])
+                                                                  for i in np.flatnonzero(hit.numpy()))
+    assert float(parts["augment/shadowed"]) == pytest.approx(3 / 6)
+
+
+def test_shadow_needs_a_road_stream_and_a_valid_config(data, tmp_path):
+    cfg = merge_config(ImitateConfig, {"model": ["tiny", "single"], "shadow": {"p": 0.3}, "epochs": 1,
+                                       "eval_benchmark": ""})
+    with pytest.raises(ConfigError, match=r"shadow.p.*fusion='none'"):
+        imitate(cfg, out=tmp_path, data=data)
+    for key, bad in (("p", 1.5), ("margin", -1.0), ("max_half_angle", 4.0), ("trail_dilation", -1)):
+        with pytest.raises(ValueError, match=f"shadow.{key}="):
+            merge_config(ImitateConfig, {"shadow": {key: bad}})

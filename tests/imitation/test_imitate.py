@@ -82,8 +82,8 @@ def test_loss_decreases_when_overfitting_a_fixed_batch(data):
 
 
 @pytest.mark.parametrize("extra", [{}, {"rsu_dropout": 0.5, "ego_blackout": 0.5, "speed_dropout": 0.5,
-                                         "precision": "bf16", "num_workers": 1}],
-                         ids=["plain", "dropout-blackout-bf16-loader"])
+                                         "shadow": {"p": 0.5}, "precision": "bf16", "num_workers": 1}],
+                         ids=["plain", "augmented-bf16-loader"])
 def test_resume_equals_uninterrupted(data, tmp_path, extra):
     imitate(_cfg(max_steps=3, **extra), out=tmp_path / "a", data=data)
     imitate(_cfg(max_steps=6, **extra), out=tmp_path / "a", data=data, resume=tmp_path / "a")

@@ -36,6 +36,7 @@ A third, on the ego state rather than the streams:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,10 +124,13 @@ class ShadowConfig:
         check_range("shadow.trail_dilation", self.trail_dilation, 0)
 
 
+@functools.cache
 def _polar(grid: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) range [m] and bearing [rad] of every cell centre of ``grid`` from its frame's origin (the sensor)."""
     xy = grid.cell_centres()  # (H, W, 2)
-    return np.hypot(xy[..., 0], xy[..., 1]), np.arctan2(xy[..., 1], xy[..., 0])
+    rng_m, bearing = np.hypot(xy[..., 0], xy[..., 1]), np.arctan2(xy[..., 1], xy[..., 0])
+    rng_m.flags.writeable = bearing.flags.writeable = False  # shared by every call
+    return rng_m, bearing
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -138,39 +142,48 @@ def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, 
                    grid: RasterGrid = S.EGO_GRID) -> torch.Tensor:
     """(B, H, W) bool: for each sample with a finite ``pick`` (B,) in [0, 1), the shadow of one of the road users
     its rasters ``bev`` (B, T, C, H, W) show inside ``window`` (B, H, W) bool (the RSU footprint), chosen as
-    candidate ``floor(pick * n_candidates)``; False everywhere for the others and where no road user qualifies.
+    candidate ``floor(pick * n_candidates)`` in raster order of their first cell; False everywhere for the others
+    and where no road user qualifies.
 
-    A road user is a connected blob of object pixels (``vehicles`` or ``vrus``) in any history frame, joined
+    A road user is an 8-connected blob of object pixels (``vehicles`` or ``vrus``) in any history frame, joined
     across frames by ``cfg.trail_dilation`` cells, so its shadow hides it in every frame. Its shadow: the cells
     at range >= (its nearest pixel's range - ``margin``) whose bearing lies within its bearing span widened by
     ``margin`` at that range: what an occluder just in front of it hides from the sensor at the frame's origin.
-    Blobs nearer than ``min_range`` or wider than ``max_half_angle`` are not candidates. Pure numpy on the CPU
-    (scipy's connected components); the batch's device is kept."""
+    Blobs nearer than ``min_range`` or wider than ``max_half_angle`` are not candidates. The whole batch in one
+    pass of scipy's connected components (no connectivity across samples); float64 geometry on the CPU."""
     B, T, C, H, W = bev.shape
-    rng_m, bearing = _polar(grid)
-    objects = [S.EGO_CHANNELS.index(c) for c in OBJECT_CHANNELS]
-    occ = (bev[:, :, objects] > 0).any(2).any(1).cpu().numpy() & window.cpu().numpy()  # (B, H, W)
     picks = pick.detach().cpu().double().numpy()
+    rows = np.flatnonzero(np.isfinite(picks))  # (b,) the picked samples
     out = np.zeros((B, H, W), dtype=bool)
-    joint = ndimage.generate_binary_structure(2, 2)  # 8-connected
-    for b in np.flatnonzero(np.isfinite(picks)):
-        if not occ[b].any():
-            continue
-        joined = ndimage.binary_dilation(occ[b], joint, cfg.trail_dilation) if cfg.trail_dilation else occ[b]
-        labels, n = ndimage.label(joined, joint)  # (H, W) road user of every joined cell, 0 = none
-        cells = np.flatnonzero(occ[b])  # object pixels (flat)
-        lab = labels.reshape(-1)[cells] - 1  # (P,) their road user, 0..n-1
-        r, phi = rng_m.reshape(-1)[cells], bearing.reshape(-1)[cells]  # (P,)
-        r_min = np.full(n, np.inf)
-        np.minimum.at(r_min, lab, r)  # (n,) nearest pixel of each road user
-        centre = np.arctan2(np.bincount(lab, np.sin(phi), n), np.bincount(lab, np.cos(phi), n))  # circular mean
-        half = np.zeros(n)
-        np.maximum.at(half, lab, np.abs(wrap_angle(phi - centre[lab])))
-        half += grid.res / (2 * np.maximum(r_min, 1e-6))  # + half a cell
-        ok = np.flatnonzero((r_min >= cfg.min_range) & (half <= cfg.max_half_angle))  # candidates
-        if len(ok) == 0:
-            continue
-        k = ok[min(int(picks[b] * len(ok)), len(ok) - 1)]
-        width = half[k] + np.arctan2(cfg.margin, r_min[k])
-        out[b] = (rng_m >= r_min[k] - cfg.margin) & (np.abs(wrap_angle(bearing - centre[k])) <= width)
+    if len(rows) == 0:
+        return torch.from_numpy(out).to(bev.device)
+    sel = torch.from_numpy(rows).to(bev.device)
+    layers = [bev.select(2, S.EGO_CHANNELS.index(c)).index_select(0, sel) for c in OBJECT_CHANNELS]  # (b, T, H, W)
+    occ = torch.stack(layers, 1).flatten(1, 2).amax(1) > 0  # (b, H, W) object pixels of any frame: the trails
+    occ = (occ & window.to(bev.device).index_select(0, sel)).cpu().numpy()
+    d = cfg.trail_dilation  # d 8-connected dilations = a (2d + 1)^2 square, within each sample
+    joined = ndimage.maximum_filter(occ, size=(1, 2 * d + 1, 2 * d + 1), mode="constant", cval=0) if d else occ
+    joint = np.zeros((3, 3, 3), dtype=bool)
+    joint[1] = True  # 8-connected within a sample, never across samples
+    labels, n = ndimage.label(joined, joint)  # (b, H, W) numbered in raster order, sample by sample; 0 = none
+    sample, cells = np.nonzero(occ.reshape(len(rows), -1))  # object pixels (P,)
+    lab = labels.reshape(len(rows), -1)[sample, cells] - 1  # (P,) their road user, 0..n-1
+    rng_m, bearing = _polar(grid)
+    r, phi = rng_m.reshape(-1)[cells], bearing.reshape(-1)[cells]  # (P,)
+    r_min = np.full(n, np.inf)
+    np.minimum.at(r_min, lab, r)  # (n,) nearest pixel of each road user
+    centre = np.arctan2(np.bincount(lab, np.sin(phi), n), np.bincount(lab, np.cos(phi), n))  # circular mean
+    half = np.zeros(n)
+    np.maximum.at(half, lab, np.abs(wrap_angle(phi - centre[lab])))
+    half += grid.res / (2 * r_min)  # + half a cell
+    owner = np.zeros(n, dtype=np.int64)
+    owner[lab] = sample  # (n,) the sample of each road user
+    ok = np.flatnonzero((r_min >= cfg.min_range) & (half <= cfg.max_half_angle))  # candidates, in label order
+    count = np.bincount(owner[ok], minlength=len(rows))  # (b,)
+    offset = np.concatenate([[0], np.cumsum(count)[:-1]])  # (b,) index in ok of each sample's first candidate
+    has = count > 0
+    k = ok[offset[has] + np.minimum((picks[rows[has]] * count[has]).astype(np.int64), count[has] - 1)]  # chosen
+    width = half[k] + np.arctan2(cfg.margin, r_min[k])  # (b',)
+    out[rows[has]] = ((rng_m[None] >= (r_min[k] - cfg.margin)[:, None, None])
+                      & (np.abs(wrap_angle(bearing[None] - centre[k][:, None, None])) <= width[:, None, None]))
     return torch.from_numpy(out).to(bev.device)

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy import ndimage
 
 from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, merge_config
@@ -228,3 +229,50 @@ def test_shadow_needs_a_road_stream_and_a_valid_config(data, tmp_path):
     for key, bad in (("p", 1.5), ("margin", -1.0), ("max_half_angle", 4.0), ("trail_dilation", -1)):
         with pytest.raises(ValueError, match=f"shadow.{key}="):
             merge_config(ImitateConfig, {"shadow": {key: bad}})
+
+
+def _shadow_reference(bev, window, pick, cfg, grid=G):
+    """shadow_regions written per sample and per road user (the first implementation): the batched one must
+    equal it, so no road user joins one of another sample and the candidates are taken in the same order."""
+    B, T, C, H, W = bev.shape
+    xy = grid.cell_centres()
+    rng_m, bearing = np.hypot(xy[..., 0], xy[..., 1]), np.arctan2(xy[..., 1], xy[..., 0])
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    occ = ((bev[:, :, [VEH, VRU]] > 0).any(2).any(1) & window).numpy()
+    out = np.zeros((B, H, W), dtype=bool)
+    joint = ndimage.generate_binary_structure(2, 2)
+    for b in np.flatnonzero(np.isfinite(pick.numpy())):
+        if not occ[b].any():
+            continue
+        joined = ndimage.binary_dilation(occ[b], joint, cfg.trail_dilation) if cfg.trail_dilation else occ[b]
+        labels, n = ndimage.label(joined, joint)
+        stats = []
+        for k in range(1, n + 1):
+            cells = (labels == k) & occ[b]
+            r_min, phi = rng_m[cells].min(), bearing[cells]
+            centre = np.arctan2(np.sin(phi).sum(), np.cos(phi).sum())
+            half = np.abs(wrap(phi - centre)).max() + grid.res / (2 * r_min)
+            if r_min >= cfg.min_range and half <= cfg.max_half_angle:
+                stats.append((r_min, centre, half))
+        if stats:
+            r_min, centre, half = stats[min(int(float(pick[b]) * len(stats)), len(stats) - 1)]
+            width = half + np.arctan2(cfg.margin, r_min)
+            out[b] = (rng_m >= r_min - cfg.margin) & (np.abs(wrap(bearing - centre)) <= width)
+    return torch.from_numpy(out)
+
+
+@pytest.mark.parametrize("cfg", [ShadowConfig(p=1.0), ShadowConfig(p=1.0, trail_dilation=0, margin=0.5),
+                                 ShadowConfig(p=1.0, max_half_angle=0.2, min_range=6.0)])
+def test_shadow_regions_equal_the_per_sample_reference(data, cfg):
+    ds = ExpertDataset(data, min_future=1)
+    batch = collate([ds[i] for i in range(0, len(ds), max(1, len(ds) // 48))])
+    g = torch.Generator().manual_seed(2)
+    bev = torch.cat([batch["bev"], _scene(4)])  # recorded rasters and the constructed scene
+    B = len(bev)
+    window = torch.ones(B, *G.shape, dtype=torch.bool)
+    window[: B // 2] = footprint(torch.tensor([[8.0, -3.0, 0.7]]).expand(B // 2, 3))  # part of the raster only
+    pick = torch.rand(B, generator=g, dtype=torch.float64)
+    pick[::5] = float("nan")
+    got = shadow_regions(bev, window, pick, cfg)
+    ref = _shadow_reference(bev, window, pick, cfg)
+    assert ref.any() and torch.equal(got, ref)

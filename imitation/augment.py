@@ -1,8 +1,8 @@
 """Training-time augmentations of the vehicle observation that decide which stream the planner must read.
 
-Two mirror images of the streams (and a third on the ego state, below), each drawn per sample and per
+Augmentations of the two streams (and one on the ego state, below), each drawn per sample and per
 optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws the same masks
-(:func:`augment_mask`):
+(:func:`augment_mask`, :func:`augment_pick`):
 
 - RSU dropout (``ImitateConfig.rsu_dropout``): the sample loses its whole road stream (``rsu_valid := 0``),
   so the ego stream must drive on its own.

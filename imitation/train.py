@@ -700,12 +700,10 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
 
     # model, clusters, optimiser ----------------------------------------------------------------------
     mcfg = planner_config(cfg)
-    if cfg.ego_blackout > 0 and mcfg.fusion == "none":
-        raise ConfigError(f"ego_blackout={cfg.ego_blackout} hides road users the road stream would show, but the "
-                          f"model ({' + '.join(cfg.model)}) has fusion='none' (no road stream); set ego_blackout=0")
-    if cfg.shadow.p > 0 and mcfg.fusion == "none":
-        raise ConfigError(f"shadow.p={cfg.shadow.p} hides a road user the road stream would show, but the "
-                          f"model ({' + '.join(cfg.model)}) has fusion='none' (no road stream); set shadow.p=0")
+    for name, p in (("ego_blackout", cfg.ego_blackout), ("shadow.p", cfg.shadow.p)):  # they hide from the ego
+        if p > 0 and mcfg.fusion == "none":
+            raise ConfigError(f"{name}={p} hides road users the road stream would show, but the model "
+                              f"({' + '.join(cfg.model)}) has fusion='none' (no road stream); set {name}=0")
     planner = build_planner(mcfg).to(device)
     start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
     ckpt = load_checkpoint(out / "last.pt") if resume else None

@@ -47,7 +47,7 @@ from scipy import ndimage
 from d2p_rl import spaces as S
 from d2p_rl.config import check_range
 from d2p_rl.envs.raster import VELOCITY_ZERO
-from d2p_rl.geometry import RasterGrid
+from d2p_rl.geometry import RasterGrid, wrap_angle
 from d2p_rl.model.warp import pose_to_theta
 
 RSU_DROPOUT_STREAM = 0x52535544  # the random streams of augment_mask, one per augmentation
@@ -131,11 +131,6 @@ def _polar(grid: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
     rng_m, bearing = np.hypot(xy[..., 0], xy[..., 1]), np.arctan2(xy[..., 1], xy[..., 0])
     rng_m.flags.writeable = bearing.flags.writeable = False  # shared by every call
     return rng_m, bearing
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, cfg: ShadowConfig,

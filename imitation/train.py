@@ -22,7 +22,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
@@ -320,9 +320,11 @@ def batch_loader(dataset: ExpertDataset | ConcatExpertDataset, index_batches: li
                       prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
 
 
-def _local_mask(n: int, p: float, seed: int, step: int, stream: int, rank_slice: slice) -> torch.Tensor | None:
-    """This rank's part of the (n,) augmentation mask of global step ``step`` (``augment_mask``), None when off."""
-    return torch.from_numpy(augment_mask(n, p, seed, step, stream)[rank_slice]) if p > 0 else None
+def _local_draw(n: int, p: float, seed: int, step: int, stream: int, rank_slice: slice,
+                draw: Callable[[int, float, int, int, int], np.ndarray] = augment_mask) -> torch.Tensor | None:
+    """This rank's part of the (n,) per-sample augmentation draw of global step ``step`` (``augment_mask``: which
+    samples it hits; ``augment_pick``: which candidate each hit sample takes), None when off."""
+    return torch.from_numpy(draw(n, p, seed, step, stream)[rank_slice]) if p > 0 else None
 
 
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -793,11 +795,10 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             for b, cpu_batch in zip(todo, loader):
                 batch = to_device(cpu_batch, device)
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
-                drop = _local_mask(len(b), cfg.rsu_dropout, cfg.seed, step, RSU_DROPOUT_STREAM, rank_slice)
-                blind = _local_mask(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
-                no_speed = _local_mask(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
-                shade = (torch.from_numpy(augment_pick(len(b), cfg.shadow.p, cfg.seed, step, EGO_SHADOW_STREAM)
-                                          [rank_slice]) if cfg.shadow.p > 0 else None)
+                drop = _local_draw(len(b), cfg.rsu_dropout, cfg.seed, step, RSU_DROPOUT_STREAM, rank_slice)
+                blind = _local_draw(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
+                no_speed = _local_draw(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
+                shade = _local_draw(len(b), cfg.shadow.p, cfg.seed, step, EGO_SHADOW_STREAM, rank_slice, augment_pick)
                 loss, parts, pout = model(batch, lam, drop, blind, no_speed, shade)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

@@ -115,6 +115,10 @@ class ShadowConfig:
     min_range: float = 3.0  # [m] road users nearer the sensor are never shadowed (no occluder fits in between)
     max_half_angle: float = 0.6  # [rad] road users (with trail) wider than this from the sensor are not shadowed
     trail_dilation: int = 2  # [cells] object pixels of the history frames this close join one road user
+    # a road user with any ``vrus`` pixel counts this many times when the shadow picks one: 1 = uniform. The RSU
+    # pays most where a pedestrian or cyclist steps out from behind a vehicle (README, session 22: ghost
+    # routes), and a uniform pick hides a VRU in only ~12 % of the shadows
+    vru_weight: float = 1.0
 
     def __post_init__(self) -> None:
         check_range("shadow.p", self.p, 0.0, 1.0)
@@ -122,6 +126,7 @@ class ShadowConfig:
         check_range("shadow.min_range", self.min_range, 0.0)
         check_range("shadow.max_half_angle", self.max_half_angle, 0.0, float(np.pi))
         check_range("shadow.trail_dilation", self.trail_dilation, 0)
+        check_range("shadow.vru_weight", self.vru_weight, 1.0)
 
 
 @functools.cache
@@ -136,9 +141,10 @@ def _polar(grid: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
 def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, cfg: ShadowConfig,
                    grid: RasterGrid = S.EGO_GRID) -> torch.Tensor:
     """(B, H, W) bool: for each sample with a finite ``pick`` (B,) in [0, 1), the shadow of one of the road users
-    its rasters ``bev`` (B, T, C, H, W) show inside ``window`` (B, H, W) bool (the RSU footprint), chosen as
-    candidate ``floor(pick * n_candidates)`` in raster order of their first cell; False everywhere for the others
-    and where no road user qualifies.
+    its rasters ``bev`` (B, T, C, H, W) show inside ``window`` (B, H, W) bool (the RSU footprint); False everywhere
+    for the others and where no road user qualifies. The candidates, in raster order of their first cell, each
+    weigh 1, or ``cfg.vru_weight`` if they hold a ``vrus`` pixel; ``pick`` chooses the one whose share of the
+    cumulative weight it falls in (with equal weights: candidate ``floor(pick * n_candidates)``).
 
     A road user is an 8-connected blob of object pixels (``vehicles`` or ``vrus``) in any history frame, joined
     across frames by ``cfg.trail_dilation`` cells, so its shadow hides it in every frame. Its shadow: the cells
@@ -154,8 +160,9 @@ def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, 
         return torch.from_numpy(out).to(bev.device)
     sel = torch.from_numpy(rows).to(bev.device)
     layers = [bev.select(2, S.EGO_CHANNELS.index(c)).index_select(0, sel) for c in OBJECT_CHANNELS]  # (b, T, H, W)
-    occ = torch.stack(layers, 1).flatten(1, 2).amax(1) > 0  # (b, H, W) object pixels of any frame: the trails
-    occ = (occ & window.to(bev.device).index_select(0, sel)).cpu().numpy()
+    trails = torch.stack(layers, 1).amax(2) > 0  # (b, 2, H, W) object pixels of any frame, per object layer
+    trails = (trails & window.to(bev.device).index_select(0, sel)[:, None]).cpu().numpy()
+    occ, vru = trails.any(1), trails[:, OBJECT_CHANNELS.index("vrus")]  # (b, H, W) the trails; those of VRUs
     d = cfg.trail_dilation  # d 8-connected dilations = a (2d + 1)^2 square, within each sample
     joined = ndimage.maximum_filter(occ, size=(1, 2 * d + 1, 2 * d + 1), mode="constant", cval=0) if d else occ
     joint = np.zeros((3, 3, 3), dtype=bool)
@@ -177,7 +184,12 @@ def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, 
     count = np.bincount(owner[ok], minlength=len(rows))  # (b,)
     offset = np.concatenate([[0], np.cumsum(count)[:-1]])  # (b,) index in ok of each sample's first candidate
     has = count > 0
-    k = ok[offset[has] + np.minimum((picks[rows[has]] * count[has]).astype(np.int64), count[has] - 1)]  # chosen
+    weight = np.where(np.bincount(lab, vru.reshape(len(rows), -1)[sample, cells], n)[ok] > 0, cfg.vru_weight, 1.0)
+    cum = np.cumsum(weight)  # (len(ok),) over the batch, so each sample's candidates are one contiguous run
+    first, last = offset[has], offset[has] + count[has] - 1
+    before = np.where(first > 0, cum[np.maximum(first - 1, 0)], 0.0)  # (b',) weight of the earlier samples'
+    target = before + picks[rows[has]] * (cum[last] - before)  # (b',) the pick's point in the run
+    k = ok[np.clip(np.searchsorted(cum, target, side="right"), first, last)]  # chosen
     width = half[k] + np.arctan2(cfg.margin, r_min[k])  # (b',)
     out[rows[has]] = ((rng_m[None] >= (r_min[k] - cfg.margin)[:, None, None])
                       & (np.abs(wrap_angle(bearing[None] - centre[k][:, None, None])) <= width[:, None, None]))

@@ -188,6 +188,19 @@ def test_shadow_only_where_the_rsu_sees_and_the_sample_is_picked():
     assert not shadow_regions(bev[:1], window[:1], torch.tensor([0.0]), ShadowConfig(p=1.0, max_half_angle=0.0)).any()
 
 
+@pytest.mark.parametrize("w", [1.0, 3.0, 100.0])
+def test_shadow_picks_a_vru_in_proportion_to_its_weight(w):
+    N = 200
+    bev = _scene(N)
+    window = torch.ones(N, *G.shape, dtype=torch.bool)
+    region = shadow_regions(bev, window, torch.arange(N, dtype=torch.float64) / N, ShadowConfig(p=1.0, vru_weight=w))
+    ped = (bev[0, :, VRU] > 0).any(0) & (_polar()[0] > 3.0)
+    car = (bev[0, :, VEH] > 0).any(0)
+    on_ped, on_car = region[:, ped].all(1), region[:, car].all(1)
+    assert (on_ped ^ on_car).all()  # every sample hides exactly one of the two candidates
+    assert abs(on_ped.sum().item() - N * w / (w + 1)) <= 1  # the pedestrian's share of the weight (to one pick)
+
+
 def test_augment_pick_hits_the_mask_and_picks_uniformly():
     pick = augment_pick(20000, 0.4, seed=3, step=7, stream=EGO_SHADOW_STREAM)
     hit = np.isfinite(pick)
@@ -226,7 +239,8 @@ def test_shadow_needs_a_road_stream_and_a_valid_config(data, tmp_path):
                                        "eval_benchmark": ""})
     with pytest.raises(ConfigError, match=r"shadow.p.*fusion='none'"):
         imitate(cfg, out=tmp_path, data=data)
-    for key, bad in (("p", 1.5), ("margin", -1.0), ("max_half_angle", 4.0), ("trail_dilation", -1)):
+    for key, bad in (("p", 1.5), ("margin", -1.0), ("max_half_angle", 4.0), ("trail_dilation", -1),
+                     ("vru_weight", 0.5)):
         with pytest.raises(ValueError, match=f"shadow.{key}="):
             merge_config(ImitateConfig, {"shadow": {key: bad}})
 
@@ -239,6 +253,7 @@ def _shadow_reference(bev, window, pick, cfg, grid=G):
     rng_m, bearing = np.hypot(xy[..., 0], xy[..., 1]), np.arctan2(xy[..., 1], xy[..., 0])
     wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
     occ = ((bev[:, :, [VEH, VRU]] > 0).any(2).any(1) & window).numpy()
+    vru = ((bev[:, :, VRU] > 0).any(1) & window).numpy()
     out = np.zeros((B, H, W), dtype=bool)
     joint = ndimage.generate_binary_structure(2, 2)
     for b in np.flatnonzero(np.isfinite(pick.numpy())):
@@ -253,16 +268,21 @@ def _shadow_reference(bev, window, pick, cfg, grid=G):
             centre = np.arctan2(np.sin(phi).sum(), np.cos(phi).sum())
             half = np.abs(wrap(phi - centre)).max() + grid.res / (2 * r_min)
             if r_min >= cfg.min_range and half <= cfg.max_half_angle:
-                stats.append((r_min, centre, half))
+                stats.append((r_min, centre, half, cfg.vru_weight if vru[b][cells].any() else 1.0))
         if stats:
-            r_min, centre, half = stats[min(int(float(pick[b]) * len(stats)), len(stats) - 1)]
+            w = np.array([s[3] for s in stats])
+            u, i = float(pick[b]) * w.sum(), 0  # the first candidate whose cumulative weight passes the pick
+            while i < len(stats) - 1 and w[: i + 1].sum() <= u:
+                i += 1
+            r_min, centre, half, _ = stats[i]
             width = half + np.arctan2(cfg.margin, r_min)
             out[b] = (rng_m >= r_min - cfg.margin) & (np.abs(wrap(bearing - centre)) <= width)
     return torch.from_numpy(out)
 
 
 @pytest.mark.parametrize("cfg", [ShadowConfig(p=1.0), ShadowConfig(p=1.0, trail_dilation=0, margin=0.5),
-                                 ShadowConfig(p=1.0, max_half_angle=0.2, min_range=6.0)])
+                                 ShadowConfig(p=1.0, max_half_angle=0.2, min_range=6.0),
+                                 ShadowConfig(p=1.0, vru_weight=8.0)])
 def test_shadow_regions_equal_the_per_sample_reference(data, cfg):
     ds = ExpertDataset(data, min_future=1)
     batch = collate([ds[i] for i in range(0, len(ds), max(1, len(ds) // 48))])

@@ -125,7 +125,8 @@ def run_route(job: dict) -> list[dict]:
         for a, v in env.vehicles.items():
             sc = v.score
             rows.append({**base, "vehicle": a, "ds": sc.ds, "rc": sc.rc, "is": sc.infraction_score,
-                         "status": sc.status, "distance_m": sc.distance_driven,
+                         "status": sc.status, "distance_m": sc.distance_driven, "time_s": sc.time_s,
+                         "mean_speed": sc.distance_driven / sc.time_s if sc.time_s > 0 else 0.0,
                          **{f"collisions_{k}": sc.count(f"collision_{k}") for k in ("vehicle", "vru", "static")},
                          "offroad": sc.count("offroad"),
                          "collisions_passive": sc.passive_collisions,
@@ -134,7 +135,7 @@ def run_route(job: dict) -> list[dict]:
         return rows
     except Exception as err:  # a failing route is reported, the benchmark goes on
         return [{**base, "vehicle": "", "ds": math.nan, "rc": math.nan, "is": math.nan, "status": "failed",
-                 "distance_m": 0.0, **dict.fromkeys(COUNT_KEYS, 0), "comm_rate": 0.0,
+                 "distance_m": 0.0, "time_s": 0.0, "mean_speed": 0.0, **dict.fromkeys(COUNT_KEYS, 0), "comm_rate": 0.0,
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
 
 
@@ -145,11 +146,14 @@ def summarise(rows: list[dict]) -> dict:
     def block(rs: list[dict]) -> dict:
         agg = aggregate(rs)
         km = sum(r["distance_m"] for r in rs) / 1000.0
+        hours = sum(r["time_s"] for r in rs) / 3600.0
         counts = {k: int(sum(r[k] for r in rs)) for k in COUNT_KEYS}
         infractions = counts["collisions_vehicle"] + counts["collisions_vru"] + counts["collisions_static"] + \
             counts["offroad"]
         return {**agg, "n_routes": len(rs), **counts, "km": km,
                 "infractions_per_km": infractions / km if km > 0 else 0.0,
+                # [m/s] distance over time driven, all routes pooled: how fast (or cautious) the planner drives
+                "mean_speed": km / hours / 3.6 if hours > 0 else 0.0,
                 "completion_rate": float(np.mean([r["status"] == "arrived" for r in rs])) if rs else 0.0,
                 "comm_rate": float(np.mean([r["comm_rate"] for r in rs])) if rs else 0.0}
 
@@ -164,7 +168,7 @@ def summarise(rows: list[dict]) -> dict:
 
 def print_table(summary: dict) -> None:
     head = (f"{'scenario':<20}{'routes':>7}{'DS':>8}{'RC':>8}{'IS':>7}{'compl.':>8}{'coll.':>7}{'passive':>8}"
-            f"{'conn.':>7}{'inf/km':>8}")
+            f"{'conn.':>7}{'inf/km':>8}{'m/s':>6}")
     print(head)
     print("-" * len(head))
 
@@ -172,7 +176,7 @@ def print_table(summary: dict) -> None:
         coll = b["collisions_vehicle"] + b["collisions_vru"] + b["collisions_static"]
         print(f"{name:<20}{b['n_routes']:>7}{b['ds']:>8.2f}{b['rc']:>8.2f}{b['is']:>7.3f}"
               f"{b['completion_rate']:>8.2f}{coll:>7}{b['collisions_passive']:>8}{b['collisions_connected']:>7}"
-              f"{b['infractions_per_km']:>8.2f}")
+              f"{b['infractions_per_km']:>8.2f}{b['mean_speed']:>6.2f}")
 
     for name, b in summary["per_scenario"].items():
         row(name, b)

@@ -44,14 +44,14 @@ def load_summaries(items: list[str]) -> dict[str, dict]:
     return out
 
 
-def load_routes(summary: Path) -> dict[tuple[str, ...], dict[str, str]]:
-    """The ``routes.csv`` beside ``summary`` keyed by (scenario, seed, episode, vehicle)."""
+def load_routes(summary: Path, metric: str = "ds") -> dict[tuple[str, ...], dict[str, str]]:
+    """The ``routes.csv`` beside ``summary`` keyed by (scenario, seed, episode, vehicle); it must hold ``metric``."""
     path = summary.parent / "routes.csv"
     if not path.is_file():
         raise SystemExit(f"report --paired: no routes.csv beside {summary}")
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    missing = [k for k in ROUTE_KEY if rows and k not in rows[0]]
+    missing = [k for k in (*ROUTE_KEY, metric) if rows and k not in rows[0]]
     if missing:
         raise SystemExit(f"report --paired: {path} lacks the columns {missing}")
     return {tuple(r[k] for k in ROUTE_KEY): r for r in rows}
@@ -99,12 +99,12 @@ def paired_table(items: list[str], metric: str = "ds") -> str:
     (base_label, base_path), *others = [summary_path(i) for i in items]
     if not others:
         raise SystemExit("report --paired: give at least two summaries (the first is the baseline)")
-    base = load_routes(base_path)
+    base = load_routes(base_path, metric)
     lines = [f"| policy | vs | scenario | routes | {metric} base | {metric} policy | difference | SE | 95 % interval |",
              "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
     for label, path in others:
         try:
-            diff = paired_difference(base, load_routes(path), metric)
+            diff = paired_difference(base, load_routes(path, metric), metric)
         except ValueError as err:
             raise SystemExit(f"report --paired: {label} vs {base_label}: {err}") from None
         for scen in ["all", *sorted(k for k in diff if k != "all")]:
@@ -138,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this Markdown file")
     parser.add_argument("--paired", action="store_true",
                         help="add the per-route difference of every policy from the first (routes.csv beside each)")
-    parser.add_argument("--metric", default="ds", choices=["ds", "rc", "is"], help="metric of --paired")
+    parser.add_argument("--metric", default="ds", choices=["ds", "rc", "is", "mean_speed", "time_s"],
+                        help="metric of --paired (mean_speed [m/s] and time_s [s] need evaluations made since they "
+                             "were added to routes.csv)")
     args = parser.parse_args(argv)
     text = table(load_summaries(args.summaries))
     if args.paired:

@@ -61,6 +61,7 @@ class RouteScore:
     progress: float = 0.0  # [m] furthest arclength reached
     position_s: float = 0.0  # [m] arclength of the vehicle's current projection on the route
     distance_driven: float = 0.0  # [m]
+    time_s: float = 0.0  # [s] time driven until the route ended (arrival, crash, blockage, deviation, time limit)
     infractions: list[str] = field(default_factory=list)
     status: str = "running"
     passive_collisions: int = 0  # collisions suffered while (nearly) standing still
@@ -102,6 +103,7 @@ class RouteScore:
                                                      max(0, self._segment - 4), self._segment + window)
         self.position_s = s
         self.distance_driven += max(0.0, speed) * dt
+        self.time_s += dt
         gained = s - self.progress
         if gained > 0:
             self.progress = s

@@ -23,6 +23,11 @@ def test_evaluate_two_routes_writes_promised_files(tmp_path):
     rows = list(csv.DictReader((tmp_path / "routes.csv").read_text().splitlines()))
     assert len(rows) == 4
     assert summary["ds"] == pytest.approx(sum(float(r["ds"]) for r in rows) / 4)
+    # mean speed pools every route: total distance over total time driven
+    dist, time = sum(float(r["distance_m"]) for r in rows), sum(float(r["time_s"]) for r in rows)
+    assert time > 0 and summary["mean_speed"] == pytest.approx(dist / time)
+    for r in rows:
+        assert float(r["mean_speed"]) == pytest.approx(float(r["distance_m"]) / float(r["time_s"]))
 
 
 def test_failing_route_is_reported_and_others_continue(tmp_path):

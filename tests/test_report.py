@@ -67,3 +67,12 @@ def test_paired_needs_the_same_routes(tmp_path, capsys):
     _write_eval(tmp_path / "same", [("a", 1, "v0", 60.0), ("a", 2, "v0", 70.0)])
     assert main([f"base={tmp_path / 'base'}", f"same={tmp_path / 'same'}", "--paired"]) == 0
     assert "| same | base | **all** | 2 | 50.00 | 65.00 | +15.00 |" in capsys.readouterr().out
+
+
+def test_paired_metric_missing_from_routes_is_named(tmp_path):
+    import pytest
+
+    _write_eval(tmp_path / "base", [("a", 1, "v0", 50.0)])
+    _write_eval(tmp_path / "other", [("a", 1, "v0", 60.0)])
+    with pytest.raises(SystemExit, match=r"lacks the columns \['mean_speed'\]"):
+        main([f"base={tmp_path / 'base'}", f"other={tmp_path / 'other'}", "--paired", "--metric", "mean_speed"])

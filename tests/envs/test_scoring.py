@@ -93,3 +93,12 @@ def test_env_episode_return_is_ds_over_100():
             ret[a] += rew.get(a, 0.0)
     for a in ret:
         assert ret[a] == pytest.approx(env.vehicles[a].score.ds / 100.0, abs=1e-9)
+
+
+def test_time_counts_only_while_the_route_runs():
+    sc = _straight()
+    for x in np.arange(0.5, 5.5, 0.5):  # 10 steps of 0.1 s at 5 m/s
+        sc.update(np.array([x, 0.0]), 5.0, 0.1, offroad=False)
+    sc.collide("vehicle", speed=5.0)
+    sc.update(np.array([6.0, 0.0]), 5.0, 0.1, offroad=False)  # after the crash: no more time or distance
+    assert sc.time_s == pytest.approx(1.0) and sc.distance_driven == pytest.approx(5.0)

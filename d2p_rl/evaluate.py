@@ -126,7 +126,7 @@ def run_route(job: dict) -> list[dict]:
             sc = v.score
             rows.append({**base, "vehicle": a, "ds": sc.ds, "rc": sc.rc, "is": sc.infraction_score,
                          "status": sc.status, "distance_m": sc.distance_driven, "time_s": sc.time_s,
-                         "mean_speed": sc.distance_driven / sc.time_s if sc.time_s > 0 else 0.0,
+                         "mean_speed": sc.mean_speed,
                          **{f"collisions_{k}": sc.count(f"collision_{k}") for k in ("vehicle", "vru", "static")},
                          "offroad": sc.count("offroad"),
                          "collisions_passive": sc.passive_collisions,
@@ -145,15 +145,15 @@ def summarise(rows: list[dict]) -> dict:
 
     def block(rs: list[dict]) -> dict:
         agg = aggregate(rs)
-        km = sum(r["distance_m"] for r in rs) / 1000.0
-        hours = sum(r["time_s"] for r in rs) / 3600.0
+        metres, seconds = sum(r["distance_m"] for r in rs), sum(r["time_s"] for r in rs)
+        km = metres / 1000.0
         counts = {k: int(sum(r[k] for r in rs)) for k in COUNT_KEYS}
         infractions = counts["collisions_vehicle"] + counts["collisions_vru"] + counts["collisions_static"] + \
             counts["offroad"]
         return {**agg, "n_routes": len(rs), **counts, "km": km,
                 "infractions_per_km": infractions / km if km > 0 else 0.0,
                 # [m/s] distance over time driven, all routes pooled: how fast (or cautious) the planner drives
-                "mean_speed": km / hours / 3.6 if hours > 0 else 0.0,
+                "mean_speed": metres / seconds if seconds > 0 else 0.0,
                 "completion_rate": float(np.mean([r["status"] == "arrived" for r in rs])) if rs else 0.0,
                 "comm_rate": float(np.mean([r["comm_rate"] for r in rs])) if rs else 0.0}
 

@@ -87,6 +87,11 @@ class RouteScore:
         return driving_score(self.rc, self.infraction_score)
 
     @property
+    def mean_speed(self) -> float:
+        """[m/s] distance driven over time driven; 0 before the first step."""
+        return self.distance_driven / self.time_s if self.time_s > 0 else 0.0
+
+    @property
     def done(self) -> bool:
         return self.status != "running"
 

@@ -110,6 +110,9 @@ class LossConfig:
     # [m/s] > 0: a plan whose end speed differs from the speed now by at least this much is a keyframe too
     # (braking for a conflict or speeding up after it while moving); 0 = starts and stops only
     keyframe_speed_change: float = 0.0
+    # how the weights above combine on a sample that several of them mark: "product" (an RSU-critical stop
+    # weighs contrast_weight * keyframe_weight) or "max" (the largest: max(contrast_weight, keyframe_weight))
+    weight_combine: str = "product"
     # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
     # losses.multiple_choice_loss); unused with one plan
     mode_weight: float = 0.5
@@ -133,6 +136,15 @@ class LossConfig:
         check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
         check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
         check_range("loss.mode_weight", self.mode_weight, 0.0)
+        check_choice("loss.weight_combine", self.weight_combine, ["product", "max"])
+        if self.weight_combine == "max":  # a weight < 1 would be lifted back to 1 by any unmarked term
+            weights = {"loss.contrast_weight": self.contrast_weight, "loss.keyframe_weight": self.keyframe_weight,
+                       **{f"loss.scenario_weights.{k}": w for k, w in self.scenario_weights.items()}}
+            low = {k: w for k, w in weights.items() if w < 1.0}
+            if low:
+                raise ConfigError(f"loss.weight_combine=max needs every sample weight >= 1 (it takes the largest "
+                                  f"one); {', '.join(f'{k}={w}' for k, w in low.items())} is below 1: use "
+                                  "loss.weight_combine=product")
 
 
 @dataclass
@@ -440,14 +452,15 @@ class Objective(nn.Module):
             obs["speed"] = zero_where(obs["speed"], speed_drop)
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
-        sample_w = None if self.scenario_weight is None else self.scenario_weight[batch["scenario"]]  # (B,)
+        factors = [] if self.scenario_weight is None else [self.scenario_weight[batch["scenario"]]]  # (B,) each
         if cfg.contrast_weight != 1.0:
             critical = rsu_critical(batch["contrast_gap"], obs["rsu_valid"], cfg.contrast_threshold)  # (B,)
-            sample_w = _weigh(sample_w, critical, cfg.contrast_weight)
+            factors.append(torch.where(critical, cfg.contrast_weight, 1.0))
         if cfg.keyframe_weight != 1.0:
             key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
                             S.POLICY_DT, cfg.keyframe_speed_change)  # (B,)
-            sample_w = _weigh(sample_w, key, cfg.keyframe_weight)
+            factors.append(torch.where(key, cfg.keyframe_weight, 1.0))
+        sample_w = combine_weights(factors, cfg.weight_combine)
         zero = out.waypoints.new_zeros(())
         mode_ce = None
         if out.modes is None:
@@ -472,10 +485,13 @@ class Objective(nn.Module):
         return loss, parts, out
 
 
-def _weigh(sample_w: torch.Tensor | None, mask: torch.Tensor, weight: float) -> torch.Tensor:
-    """Per-sample L1 weights (B,) times ``weight`` where ``mask`` (B,) is set; ``None`` stands for all ones."""
-    w = torch.where(mask, weight, 1.0)  # (B,)
-    return w if sample_w is None else sample_w * w
+def combine_weights(factors: Sequence[torch.Tensor], how: str = "product") -> torch.Tensor | None:
+    """Per-sample L1 weights (B,) from the (B,) weights of each term (``LossConfig.weight_combine``): their
+    product, or their largest; ``None`` (all ones) without any term."""
+    if not factors:
+        return None
+    stacked = torch.stack(list(factors))  # (n_terms, B)
+    return stacked.prod(0) if how == "product" else stacked.amax(0)
 
 
 @torch.no_grad()

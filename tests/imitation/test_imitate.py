@@ -20,6 +20,7 @@ from d2p_rl.imitation.train import (
     ImitateConfig,
     Objective,
     batch_loader,
+    combine_weights,
     imitate,
     resolve_precision,
     scenario_weight_table,
@@ -202,6 +203,32 @@ def test_contrast_weight_weights_the_samples_where_the_rsu_matters_and_is_valid(
     # the smoke data has no contrast policy: a weight other than 1 would weight nothing, so it is refused
     with pytest.raises(ConfigError, match=r"loss.contrast_weight=4.0 needs data collected with a contrast"):
         imitate(_cfg(max_steps=1, loss={"contrast_weight": 4.0}), out=tmp_path, data=data)
+
+
+@pytest.mark.parametrize("how", ["product", "max"])
+def test_weight_combine_takes_the_product_or_the_largest_weight_of_a_sample(data, how):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["speed"] = torch.tensor([[5.0], [5.0], [6.0], [6.0], [5.0], [6.0]])  # [m/s]
+    batch["waypoints"] = torch.stack([_motion(4.0, 0.0), _motion(4.0, 0.0), _motion(6.0, 6.0), _motion(6.0, 6.0),
+                                      _motion(4.0, 0.0), _motion(6.0, 6.0)])  # stops (keyframes) and cruises
+    batch["waypoints_valid"] = torch.ones(6, S.T_FUTURE, dtype=torch.bool)
+    batch["contrast_gap"] = torch.tensor([2.0, 0.0, 2.0, 0.0, 2.0, 0.0])  # [m]
+    batch["rsu_valid"] = torch.ones(6, 1)
+    planner = build_planner(load_planner_config("tiny")).eval()
+    loss = replace(ImitateConfig().loss, contrast_weight=4.0, keyframe_weight=3.0, weight_combine=how)
+    key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], loss.keyframe_speed, S.POLICY_DT)
+    assert key.tolist() == [True, True, False, False, True, False]
+    both = 12.0 if how == "product" else 4.0  # a critical stop
+    _assert_weighted_l1(planner, loss, batch, torch.tensor([both, 3.0, 4.0, 1.0, both, 1.0]))
+    assert combine_weights([], how) is None
+
+
+def test_weight_combine_max_refuses_a_weight_below_one():
+    with pytest.raises(ConfigError, match=r"loss.weight_combine=max .*loss.scenario_weights.ghost_pedestrian=0.5"):
+        merge_config(ImitateConfig, overrides=["loss.weight_combine=max", "loss.scenario_weights.ghost_pedestrian=0.5"])
+    with pytest.raises(ConfigError, match=r"loss.weight_combine.*allowed"):
+        merge_config(ImitateConfig, overrides=["loss.weight_combine=sum"])
 
 
 def test_validation_reports_the_ade_of_the_rsu_critical_samples(data):

@@ -416,6 +416,8 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         both = valid[:, 0] & other_valid[:, 0]  # (L,) frames with both plans
         dist = np.linalg.norm(wps.astype(np.float64) - other.astype(np.float64), axis=-1).mean(-1)  # (L,) [m]
         parts["contrast_gap"].append(np.where(both, dist, 0.0).astype(np.float32))
+        parts["contrast_waypoints"].append(other)
+        parts["contrast_valid"].append(other_valid)
         sc = env.vehicles[a].score
         for key, value in (("status", STATUS[sc.status]), ("ds", sc.ds), ("rc", sc.rc),
                            ("is", sc.infraction_score), ("offset", offset), ("length", n)):
@@ -504,7 +506,8 @@ def _schema(labels: str) -> dict:
                    "command": ["uint8", [len(S.COMMANDS)]], "speed": ["float32", [1]], "pose": ["float64", [3]],
                    "vehicle": ["int8", []], "step": ["int16", []], "waypoints": ["float32", [F, 2]],
                    "waypoints_valid": ["bool", [F]], "curvature": ["float32", [len(CURVATURE_FEATURES)]],
-                   "contrast_gap": ["float32", []]},
+                   "contrast_gap": ["float32", []], "contrast_waypoints": ["float32", [F, 2]],
+                   "contrast_valid": ["bool", [F]]},
         "routes": {"status": ["uint8", []], "ds": ["float32", []], "rc": ["float32", []], "is": ["float32", []],
                    "offset": ["int64", []], "length": ["int64", []]},
         "history": T, "future": F, "policy_dt": S.POLICY_DT,
@@ -512,6 +515,8 @@ def _schema(labels: str) -> dict:
         "labels": labels_doc,
         "contrast_gap": "mean L2 [m] between the label plan and the contrast policy's plan from the same state "
                         "(0: no contrast policy, or a frame without a plan)",
+        "contrast_waypoints": "the contrast policy's plan from the same state, as waypoints (zeros and False in "
+                              "contrast_valid without a contrast policy or a plan)",
     }
 
 

@@ -43,6 +43,10 @@ curvature           float32    [4]         ``CURVATURE_FEATURES`` of that future
 contrast_gap        float32    []          [m] mean distance between the label plan and the plan of the
                                            collect config's ``contrast`` policy from the same state (0 without
                                            one, and in datasets written before the field: read as zeros)
+contrast_waypoints  float32    [10, 2]     the ``contrast`` policy's plan from the same state (zeros without one,
+                                           and in datasets written before the field)
+contrast_valid      bool       [10]        False where there is no contrast plan (no contrast policy, the
+                                           terminal frame, datasets written before the field)
 ==================  =========  ==========  =========================================================
 
 ``routes``: ``status`` uint8 (``d2p_rl.envs.scoring.STATUS`` code of how the route ended), ``ds``, ``rc``,
@@ -93,8 +97,10 @@ MAX_VEHICLES = 4  # route_id = episode * MAX_VEHICLES + vehicle (EnvConfig allow
 CURVATURE_FEATURES = ("kappa_near", "kappa_far", "yaw_change", "length")
 MIN_ARC = 1.0  # [m] floor of the arc length in kappa: a standing vehicle has curvature ~0, not noise / 0
 FLOAT_KEYS = ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed")
-LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", "contrast_gap")
-OPTIONAL_KEYS = ("contrast_gap",)  # frame keys added after FORMAT_VERSION 1: zeros where a dataset lacks them
+LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", "contrast_gap", "contrast_waypoints", "contrast_valid")
+# frame keys added after FORMAT_VERSION 1, with their dtype and per-frame shape: zeros where a dataset lacks them
+OPTIONAL_KEYS = {"contrast_gap": (torch.float32, ()), "contrast_waypoints": (torch.float32, (S.T_FUTURE, 2)),
+                 "contrast_valid": (torch.bool, (S.T_FUTURE,))}
 
 
 def episode_dir(root: Path, index: int) -> Path:
@@ -262,9 +268,9 @@ class ExpertDataset(Dataset):
         if frames is None:
             td = TensorDict.load_memmap(self.episode_paths[k])["frames"]
             frames = {key: value.as_subclass(torch.Tensor) for key, value in td.items()}
-            for key in OPTIONAL_KEYS:
+            for key, (dtype, shape) in OPTIONAL_KEYS.items():
                 if key not in frames:
-                    frames[key] = torch.zeros(len(frames["step"]), dtype=torch.float32)
+                    frames[key] = torch.zeros((len(frames["step"]), *shape), dtype=dtype)
             self._tds[k] = frames
         return frames
 

@@ -113,6 +113,12 @@ class LossConfig:
     # how the weights above combine on a sample that several of them mark: "product" (an RSU-critical stop
     # weighs contrast_weight * keyframe_weight) or "max" (the largest: max(contrast_weight, keyframe_weight))
     weight_combine: str = "product"
+    # the L1 target of a sample whose RSU message is invalid (lost in the data, or dropped by rsu_dropout):
+    # "expert" (its plan, made with privileged knowledge the planner's input then lacks) or "contrast" (the
+    # contrast policy's plan from the same state, e.g. expert_ego: what the ego view alone justifies). With
+    # "contrast" an RSU-critical state teaches both halves: brake with the RSU message, go on without it; the
+    # contrast weight then applies to both. Needs data collected with `collect contrast=...` since sess. 26.
+    label_without_rsu: str = "expert"
     # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
     # losses.multiple_choice_loss); unused with one plan
     mode_weight: float = 0.5
@@ -137,6 +143,7 @@ class LossConfig:
         check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
         check_range("loss.mode_weight", self.mode_weight, 0.0)
         check_choice("loss.weight_combine", self.weight_combine, ["product", "max"])
+        check_choice("loss.label_without_rsu", self.label_without_rsu, ["expert", "contrast"])
         if self.weight_combine == "max":  # a weight < 1 would be lifted back to 1 by any unmarked term
             weights = {"loss.contrast_weight": self.contrast_weight, "loss.keyframe_weight": self.keyframe_weight,
                        **{f"loss.scenario_weights.{k}": w for k, w in self.scenario_weights.items()}}
@@ -452,22 +459,31 @@ class Objective(nn.Module):
             obs["speed"] = zero_where(obs["speed"], speed_drop)
         with torch.autocast(batch["waypoints"].device.type, dtype=torch.bfloat16, enabled=self.bf16):
             out = self.planner(obs)
-        factors = [] if self.scenario_weight is None else [self.scenario_weight[batch["scenario"]]]  # (B,) each
+        target, target_valid = batch["waypoints"], batch["waypoints_valid"]  # (B, T_f, 2), (B, T_f)
+        critical = None
         if cfg.contrast_weight != 1.0:
             critical = rsu_critical(batch["contrast_gap"], obs["rsu_valid"], cfg.contrast_threshold)  # (B,)
+        if cfg.label_without_rsu == "contrast":
+            swap = (obs["rsu_valid"][:, 0] <= 0) & batch["contrast_valid"][:, 0]  # (B,) no RSU, a contrast plan
+            target = torch.where(swap[:, None, None], batch["contrast_waypoints"], target)
+            target_valid = torch.where(swap[:, None], batch["contrast_valid"], target_valid)
+            if critical is not None:  # the other half of an RSU-critical state weighs as much
+                critical = critical | (swap & (batch["contrast_gap"] >= cfg.contrast_threshold))
+        factors = [] if self.scenario_weight is None else [self.scenario_weight[batch["scenario"]]]  # (B,) each
+        if critical is not None:
             factors.append(torch.where(critical, cfg.contrast_weight, 1.0))
         if cfg.keyframe_weight != 1.0:
-            key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], cfg.keyframe_speed,
-                            S.POLICY_DT, cfg.keyframe_speed_change)  # (B,)
+            key = keyframes(batch["speed"], target, target_valid, cfg.keyframe_speed, S.POLICY_DT,
+                            cfg.keyframe_speed_change)  # (B,) of the plan trained on
             factors.append(torch.where(key, cfg.keyframe_weight, 1.0))
         sample_w = combine_weights(factors, cfg.weight_combine)
         zero = out.waypoints.new_zeros(())
         mode_ce = None
         if out.modes is None:
-            l1 = waypoint_l1(out.waypoints, batch["waypoints"], batch["waypoints_valid"], cfg.step_weights, sample_w)
+            l1 = waypoint_l1(out.waypoints, target, target_valid, cfg.step_weights, sample_w)
         else:
-            l1, mode_ce, _ = multiple_choice_loss(out.modes, out.mode_logits, batch["waypoints"],
-                                                  batch["waypoints_valid"], cfg.step_weights, sample_w)
+            l1, mode_ce, _ = multiple_choice_loss(out.modes, out.mode_logits, target, target_valid,
+                                                  cfg.step_weights, sample_w)
         labels = cluster_labels(batch["curvature"], self.centres, self.scale, cfg.router_label == "soft",
                                 cfg.label_temperature)
         logits = {name: lg.float() for name, lg in out.router_logits.items()}  # bf16 under autocast
@@ -710,6 +726,13 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         raise ConfigError(f"loss.contrast_weight={cfg.loss.contrast_weight} needs data collected with a "
                           f"contrast policy (collect contrast=expert_ego); {', '.join(str(r) for r in roots)} has "
                           "none (set loss.contrast_weight=1 or collect with contrast)")
+    if cfg.loss.label_without_rsu == "contrast":
+        lacking = [str(d.root) for d in parts if not d.manifest.get("config", {}).get("contrast")
+                   or "contrast_waypoints" not in d.manifest.get("schema", {}).get("frames", {})]
+        if lacking:
+            raise ConfigError(f"loss.label_without_rsu=contrast needs the contrast policy's plans in every dataset "
+                              f"(collect contrast=expert_ego, since session 26); {', '.join(lacking)} lacks them "
+                              "(set loss.label_without_rsu=expert or collect again with contrast)")
     critical_threshold = cfg.loss.contrast_threshold if contrast else None  # val/ade/rsu_critical when not None
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)

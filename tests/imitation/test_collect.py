@@ -352,10 +352,12 @@ def test_contrast_gap_is_the_distance_between_the_two_plans_from_each_state(tmp_
     collect(cfg, out=tmp_path / "with")
     collect(dataclasses.replace(cfg, contrast=""), out=tmp_path / "without")
     a, b = episode_tensors(tmp_path / "with")[0], episode_tensors(tmp_path / "without")[0]
+    contrast_keys = {("frames", k) for k in ("contrast_gap", "contrast_waypoints", "contrast_valid")}
     for key in a.keys(True, True):
-        if key != ("frames", "contrast_gap"):
+        if key not in contrast_keys:
             assert torch.equal(a[key], b[key]), key
-    assert not b["frames", "contrast_gap"].any()
+    assert not b["frames", "contrast_gap"].any() and not b["frames", "contrast_valid"].any()
+    assert not b["frames", "contrast_waypoints"].any()
     # recompute the gap of every frame by replaying the episode with both policies
     spec = episode_spec(cfg, 0)
     env = V2XParallelEnv(spec.env, spec.channel)
@@ -364,15 +366,23 @@ def test_contrast_gap_is_the_distance_between_the_two_plans_from_each_state(tmp_
     expert.reset(env)
     ego_view.reset(env)
     want: dict = {}
+    want_plan: dict = {}
     while env.agents:
         plans, other = expert.act(env, obs), ego_view.act(env, obs)
         for agent, wp in plans.items():
             want[(int(agent.split("_")[1]), env.step_count)] = np.linalg.norm(wp - other[agent], axis=-1).mean()
+            want_plan[(int(agent.split("_")[1]), env.step_count)] = np.asarray(other[agent], np.float32)
         obs, _, _, _, _ = env.step(plans)
     frames = a["frames"]
     got = {(int(v), int(t)): float(g) for v, t, g in zip(frames["vehicle"], frames["step"], frames["contrast_gap"])}
     for key, gap in got.items():
         assert gap == pytest.approx(want.get(key, 0.0), abs=1e-5), key  # the terminal frame (no plan): 0
+    # the contrast plan itself is stored, valid exactly where it was made
+    for i, (v, t) in enumerate(zip(frames["vehicle"].tolist(), frames["step"].tolist())):
+        plan = want_plan.get((v, t))
+        assert bool(frames["contrast_valid"][i].all()) == (plan is not None) == bool(frames["contrast_valid"][i].any())
+        if plan is not None:
+            np.testing.assert_allclose(frames["contrast_waypoints"][i].numpy(), plan, atol=1e-6)
     assert max(got.values()) > 0.5  # the hidden pedestrian changes the expert's plan somewhere
 
 
@@ -387,9 +397,14 @@ def test_a_dataset_without_contrast_gap_reads_it_as_zeros(tmp_path):
     collect(small_config(), out=tmp_path)
     path = episode_dir(tmp_path, 0) / EPISODE_DATA
     td = TensorDict.load_memmap(path).clone()
-    del td["frames", "contrast_gap"]  # as written before the field existed
+    for key in ("contrast_gap", "contrast_waypoints", "contrast_valid"):
+        del td["frames", key]  # as written before the fields existed
     shutil.rmtree(path)
     td.memmap_(path)
     ds = ExpertDataset(tmp_path)
     assert torch.equal(ds[0]["contrast_gap"], torch.tensor(0.0))
-    assert not ds.load_into_memory().batch(np.arange(len(ds)))["contrast_gap"].any()
+    assert torch.equal(ds[0]["contrast_waypoints"], torch.zeros(S.T_FUTURE, 2))
+    assert torch.equal(ds[0]["contrast_valid"], torch.zeros(S.T_FUTURE, dtype=torch.bool))
+    batch = ds.load_into_memory().batch(np.arange(len(ds)))
+    assert not batch["contrast_gap"].any() and not batch["contrast_valid"].any()
+    assert batch["contrast_waypoints"].shape == (len(ds), S.T_FUTURE, 2)

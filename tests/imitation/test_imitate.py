@@ -224,6 +224,34 @@ def test_weight_combine_takes_the_product_or_the_largest_weight_of_a_sample(data
     assert combine_weights([], how) is None
 
 
+def test_label_without_rsu_contrast_trains_the_samples_without_an_rsu_message_on_the_contrast_plan(data, tmp_path):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    batch["contrast_waypoints"] = batch["waypoints"] + torch.tensor([1.0, -2.0])  # [m] another plan everywhere
+    batch["contrast_valid"] = torch.ones(6, S.T_FUTURE, dtype=torch.bool)
+    batch["contrast_valid"][3] = False  # sample 3: no contrast plan, keeps the expert's
+    batch["contrast_gap"] = torch.tensor([2.0, 2.0, 0.0, 2.0, 2.0, 0.0])
+    batch["rsu_valid"] = torch.tensor([[1.0], [0.0], [0.0], [0.0], [1.0], [1.0]])  # lost in the data: 1, 2, 3
+    drop = torch.tensor([False, False, False, False, True, False])  # sample 4: dropped in training
+    planner = build_planner(load_planner_config("tiny")).eval()
+    loss = replace(ImitateConfig().loss, label_without_rsu="contrast", contrast_weight=4.0)
+    args = (torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3})
+    with torch.no_grad():
+        _, parts, out = Objective(planner, loss, *args)(batch, 0.0, drop)
+    swap = torch.tensor([False, True, True, False, True, False])
+    target = torch.where(swap[:, None, None], batch["contrast_waypoints"], batch["waypoints"])
+    per_sample = (out.waypoints - target).abs().sum(-1).mean(-1) / 2  # (B,) all 10 valid
+    # critical (gap >= 0.5): sample 0 with its RSU message, 1 and 4 on the contrast plan without it; 3 has
+    # neither an RSU message nor a contrast plan, so its expert label is not weighted
+    w = torch.tensor([4.0, 4.0, 1.0, 1.0, 4.0, 1.0])
+    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+    # the smoke data has no contrast plans: refused, naming the field
+    with pytest.raises(ConfigError, match=r"loss.label_without_rsu=contrast needs the contrast policy's plans"):
+        imitate(_cfg(max_steps=1, loss={"label_without_rsu": "contrast"}), out=tmp_path, data=data)
+    with pytest.raises(ConfigError, match=r"loss.label_without_rsu.*allowed"):
+        merge_config(ImitateConfig, overrides=["loss.label_without_rsu=ego"])
+
+
 def test_weight_combine_max_refuses_a_weight_below_one():
     with pytest.raises(ConfigError, match=r"loss.weight_combine=max .*loss.scenario_weights.ghost_pedestrian=0.5"):
         merge_config(ImitateConfig, overrides=["loss.weight_combine=max", "loss.scenario_weights.ghost_pedestrian=0.5"])

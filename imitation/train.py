@@ -118,6 +118,8 @@ class LossConfig:
     # contrast policy's plan from the same state, e.g. expert_ego: what the ego view alone justifies). With
     # "contrast" an RSU-critical state teaches both halves: brake with the RSU message, go on without it; the
     # contrast weight then applies to both. Needs data collected with `collect contrast=...` since sess. 26.
+    # Measured in session 27 (README): at seed 3 it did not help, and with contrast_weight=3 the planner read
+    # rsu_valid = 0 as "speed up" (occlusion with the RSU cut 52.44): evaluate with channel.packet_loss=1.0.
     label_without_rsu: str = "expert"
     # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
     # losses.multiple_choice_loss); unused with one plan

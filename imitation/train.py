@@ -723,14 +723,15 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     if len(dataset) == 0:
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
     scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
-    contrast = any(bool(d.manifest.get("config", {}).get("contrast")) for d in parts)  # collect contrast=...
+    with_contrast = [bool(d.manifest.get("config", {}).get("contrast")) for d in parts]  # collect contrast=...
+    contrast = any(with_contrast)
     if cfg.loss.contrast_weight != 1.0 and not contrast:
         raise ConfigError(f"loss.contrast_weight={cfg.loss.contrast_weight} needs data collected with a "
                           f"contrast policy (collect contrast=expert_ego); {', '.join(str(r) for r in roots)} has "
                           "none (set loss.contrast_weight=1 or collect with contrast)")
     if cfg.loss.label_without_rsu == "contrast":
-        lacking = [str(d.root) for d in parts if not d.manifest.get("config", {}).get("contrast")
-                   or "contrast_waypoints" not in d.manifest.get("schema", {}).get("frames", {})]
+        lacking = [str(d.root) for d, has in zip(parts, with_contrast)
+                   if not has or "contrast_waypoints" not in d.manifest.get("schema", {}).get("frames", {})]
         if lacking:
             raise ConfigError(f"loss.label_without_rsu=contrast needs the contrast policy's plans in every dataset "
                               f"(collect contrast=expert_ego, since session 26); {', '.join(lacking)} lacks them "

@@ -108,6 +108,35 @@ def keyframes(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor,
     return valid.all(-1) & change
 
 
+def occupancy_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Auxiliary road-occupancy loss: class-balanced binary cross-entropy (Xie & Tu, HED, 2015) of ``logits``
+    (B, n, h, w) against ``target`` (same shape, 0 / 1) over the cells of the samples with ``valid`` (B,) set
+    (a sample without an RSU message has nothing to read out). Per channel the occupied and the free cells
+    weigh half each, so a layer as sparse as the pedestrians' (under 1 % of the cells) is not learned as
+    "always free"; a channel with no occupied (or no free) cell in the batch counts its other half alone.
+    The mean over channels; 0 when no sample is valid."""
+    per_cell = F.binary_cross_entropy_with_logits(logits.float(), target.float(), reduction="none")  # (B, n, h, w)
+    m = valid.to(per_cell.dtype)[:, None, None, None]  # (B, 1, 1, 1)
+    occupied = (target > 0.5).to(per_cell.dtype)  # (B, n, h, w)
+    halves, present = [], []
+    for w in (occupied * m, (1.0 - occupied) * m):  # occupied cells, free cells
+        count = w.sum((0, 2, 3))  # (n,)
+        halves.append((per_cell * w).sum((0, 2, 3)) / count.clamp_min(1.0))  # (n,)
+        present.append(count > 0)
+    halves_, present_ = torch.stack(halves), torch.stack(present).to(per_cell.dtype)  # (2, n) each
+    per_channel = (halves_ * present_).sum(0) / present_.sum(0).clamp_min(1.0)  # (n,)
+    has = present_.amax(0)  # (n,) 1 where the channel has any valid cell
+    return (per_channel * has).sum() / has.sum().clamp_min(1.0)
+
+
+def occupancy_counts(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(3, n) counts over the samples with ``valid`` (B,) set, per channel of ``logits`` / ``target`` (B, n, h,
+    w): cells predicted and actually occupied, predicted occupied (logit > 0), actually occupied."""
+    pred = (logits > 0) & valid[:, None, None, None]  # (B, n, h, w)
+    actual = (target > 0.5) & valid[:, None, None, None]  # (B, n, h, w)
+    return torch.stack([(pred & actual).sum((0, 2, 3)), pred.sum((0, 2, 3)), actual.sum((0, 2, 3))])  # (3, n)
+
+
 def balance_loss(logits: torch.Tensor, top_k: int) -> torch.Tensor:
     """Switch-style load balance over the tokens of ``logits`` (..., E)."""
     E = logits.shape[-1]

@@ -65,6 +65,8 @@ from d2p_rl.imitation.losses import (
     keyframes,
     lambda_router,
     multiple_choice_loss,
+    occupancy_bce,
+    occupancy_counts,
     router_stats,
     router_supervision,
     rsu_critical,
@@ -124,6 +126,11 @@ class LossConfig:
     # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
     # losses.multiple_choice_loss); unused with one plan
     mode_weight: float = 0.5
+    # weight of the auxiliary road-occupancy loss of a model with the head (model.road_aux, `model=[default,
+    # road_aux]`): binary cross-entropy of which ego-grid cells hold the RSU's objects, read out of the road
+    # tokens, over the samples whose RSU message is valid (after rsu_dropout), occupied and free cells weighing
+    # half each per channel (losses.occupancy_bce); unused without the head
+    road_aux_weight: float = 1.0
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
     lambda_moe: float = 0.01  # weight of the Switch load-balance loss
@@ -144,6 +151,7 @@ class LossConfig:
         check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
         check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
         check_range("loss.mode_weight", self.mode_weight, 0.0)
+        check_range("loss.road_aux_weight", self.road_aux_weight, 0.0)
         check_choice("loss.weight_combine", self.weight_combine, ["product", "max"])
         check_choice("loss.label_without_rsu", self.label_without_rsu, ["expert", "contrast"])
         if self.weight_combine == "max":  # a weight < 1 would be lifted back to 1 by any unmarked term
@@ -498,6 +506,12 @@ class Objective(nn.Module):
         if mode_ce is not None:
             loss = loss + cfg.mode_weight * mode_ce
             parts["train/mode_ce"] = mode_ce.detach()
+        if out.road_occupancy is not None and cfg.road_aux_weight > 0:
+            valid, pose = rsu_link(obs)  # (B,), (B, 3): the link the road tokens were made from
+            occ_target = self.planner.road_aux.target(obs["rsu_bev"], pose)  # (B, n, h, w)
+            aux = occupancy_bce(out.road_occupancy, occ_target, valid)
+            loss = loss + cfg.road_aux_weight * aux
+            parts["train/road_aux"] = aux.detach()
         if shadowed is not None:
             parts["augment/shadowed"] = shadowed  # share of the batch's samples that got a shadow
         return loss, parts, out
@@ -521,12 +535,15 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
     ``critical_threshold`` (data collected with a contrast policy) also the ADE of the RSU-critical samples
     (``contrast_gap >= critical_threshold``, RSU message valid), ``val/ade/rsu_critical``; with
     ``keyframe_speed`` the ADE of the keyframes (:func:`~d2p_rl.imitation.losses.keyframes`) that start from
-    standstill and that come to a stop, ``val/ade/keyframe_start`` / ``val/ade/keyframe_stop``."""
+    standstill and that come to a stop, ``val/ade/keyframe_start`` / ``val/ade/keyframe_stop``; for a planner
+    with the road-occupancy head, its recall and precision per channel on the samples whose RSU message is
+    valid, ``val/road_aux/<channel>_recall`` / ``_precision``."""
     planner.eval()
     ade_all, fde_all, scen_all, crit_all, key_all, min_ade_all, mode_all = [], [], [], [], [], [], []
     idx_by_tok: dict[str, list[torch.Tensor]] = {}
     logit_by_tok: dict[str, list[torch.Tensor]] = {}
     labels_all = []
+    occ_counts = None  # (3, n): true positives, predicted, actual cells of the road-occupancy head
     batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
     if max_batches:
         batches = batches[:max_batches]
@@ -555,6 +572,10 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
             logit_by_tok.setdefault(name, []).append(out.router_logits[name].cpu())
         if centres is not None:
             labels_all.append(cluster_labels(batch["curvature"], centres, scale, soft=False).cpu())
+        if out.road_occupancy is not None:
+            valid, pose = rsu_link(batch)
+            counts = occupancy_counts(out.road_occupancy, planner.road_aux.target(batch["rsu_bev"], pose), valid)
+            occ_counts = counts.cpu() if occ_counts is None else occ_counts + counts.cpu()
     planner.train()
     ade, fde, scen = torch.cat(ade_all), torch.cat(fde_all), torch.cat(scen_all)
     names = dataset.scenario_names
@@ -579,6 +600,11 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
             result[f"val/keyframe_{kind}_samples"] = int(key[:, j].sum())
             if key[:, j].any():
                 result[f"val/ade/keyframe_{kind}"] = float(ade[key[:, j]].mean())
+    if occ_counts is not None:  # recall / precision of the occupied cells at probability 0.5, per channel
+        for j, ch in enumerate(planner.cfg.road_aux.channels):
+            tp, pred, actual = (float(c) for c in occ_counts[:, j])
+            result[f"val/road_aux/{ch}_recall"] = tp / actual if actual else float("nan")
+            result[f"val/road_aux/{ch}_precision"] = tp / pred if pred else float("nan")
     idx = {k: torch.cat(v) for k, v in idx_by_tok.items()}
     logits = {k: torch.cat(v) for k, v in logit_by_tok.items()}
     result.update({k.replace("moe/", "val_moe/"): v for k, v in router_stats(idx, logits).items()})

@@ -32,6 +32,8 @@ FFN_KINDS = ("moe", "dense")
 MOTION_VARIANTS = ("3d", "2plus1d")
 POSITION_KINDS = ("learned", "rotary")
 WARP_MODES = ("bilinear", "nearest")
+ROAD_TOKEN_FUSIONS = ("planning", "planning_late")  # the fusions whose context holds road tokens
+OBJECT_CHANNELS = ("vehicles", "vrus")  # RSU raster layers the road-occupancy head may predict
 
 
 def _choice(owner: str, name: str, value: str, allowed: Sequence[str]) -> None:
@@ -239,6 +241,27 @@ class LateFusionConfig:
 
 
 @dataclass
+class RoadAuxConfig:
+    """Auxiliary road-occupancy head (off when ``channels`` is empty): a linear read-out of the road tokens,
+    as the decoder receives them, that predicts which cells of the ego motion grid (``ego_motion`` size, 6 m
+    cells in the default) hold the RSU's current-frame objects of ``channels``, warped into the ego frame with
+    the observed ``rsu_pose``. Trained by ``loss.road_aux_weight`` (imitation only; the planning path ignores it).
+
+    Why: the road stream trained on the plan loss alone does not carry a pedestrian the RSU sees (README,
+    sessions 7 and 11: one 1 m pixel in 4 m, then 6 m cells); auxiliary BEV perception losses on the fused
+    features are what make end-to-end planners keep objects in their tokens (TransFuser, Chitta et al. 2022).
+    """
+
+    channels: list[str] = field(default_factory=list)  # RSU object layers, e.g. [vehicles, vrus]
+
+    def __post_init__(self) -> None:
+        for ch in self.channels:
+            _choice("RoadAuxConfig", "channels", ch, OBJECT_CHANNELS)
+        if len(set(self.channels)) != len(self.channels):
+            raise ValueError(f"RoadAuxConfig.channels = {list(self.channels)!r} names a channel twice")
+
+
+@dataclass
 class PlannerConfig:
     """The whole planner. ``fusion`` and ``head`` pick parts from the registries ``FUSIONS`` and
     ``HEADS`` (d2p_rl.model.fusion / d2p_rl.model.decoder) at build time:
@@ -272,6 +295,7 @@ class PlannerConfig:
     mlp_head: MLPHeadConfig = field(default_factory=MLPHeadConfig)
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     late: LateFusionConfig = field(default_factory=LateFusionConfig)
+    road_aux: RoadAuxConfig = field(default_factory=RoadAuxConfig)
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -311,6 +335,11 @@ class PlannerConfig:
                     f"PlannerConfig.late has channel {ch!r}; it must be in both EGO_CHANNELS "
                     f"{spaces.EGO_CHANNELS} and RSU_CHANNELS {spaces.RSU_CHANNELS}"
                 )
+        if self.road_aux.channels and self.fusion not in ROAD_TOKEN_FUSIONS:
+            raise ValueError(
+                f"PlannerConfig.road_aux reads the road tokens; fusion = {self.fusion!r} has none "
+                f"(allowed with road_aux: {', '.join(map(repr, ROAD_TOKEN_FUSIONS))}); set road_aux.channels: []"
+            )
         if self.fusion == "perception":
             c_ego, c_road = self.ego_encoder.channels[-1], self.road_encoder.channels[-1]
             if c_ego != c_road:

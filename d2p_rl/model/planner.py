@@ -22,12 +22,13 @@ import torch
 from torch import nn
 
 from d2p_rl.model.config import ConditionConfig, PlannerConfig
-from d2p_rl.model.decoder import HEADS, TARGET
+from d2p_rl.model.decoder import HEADS, ROAD, TARGET
 from d2p_rl.model.encoder import BEVEncoder
 from d2p_rl.model.fusion import FUSIONS, RoadFeatures
 from d2p_rl.model.layers import init_weights
 from d2p_rl.model.moe import MoE
 from d2p_rl.model.motion import MotionNetwork
+from d2p_rl.model.road_aux import RoadOccupancyHead
 from d2p_rl.model.tokenizer import FlexibleTokenizer
 
 
@@ -44,6 +45,8 @@ class PlannerOutput:
     - context: (B, S_c, d) tokens entering the head, [target; ego; road] (for a critic to reuse).
     - context_mask: (B, S_c) bool, False for tokens that must be ignored (road tokens when rsu_valid = 0).
     - token_types: (S_c,) long, ``TARGET`` / ``EGO`` / ``ROAD`` (d2p_rl.model.decoder).
+    - road_occupancy: (B, n, h, w) logits of the auxiliary road-occupancy head (``PlannerConfig.road_aux``:
+      which ego-grid cells hold the RSU's objects, read out of the road tokens), else None.
     - modes: (B, K, T_f, 2) [m] every candidate plan of a head with ``decoder.n_modes`` K > 1 (``waypoints``
       is the best-scored one), else None; mode_logits: (B, K) their scores, else None.
     """
@@ -57,6 +60,7 @@ class PlannerOutput:
     token_types: torch.Tensor
     modes: torch.Tensor | None = None
     mode_logits: torch.Tensor | None = None
+    road_occupancy: torch.Tensor | None = None
 
 
 class ConditionEmbed(nn.Module):
@@ -91,6 +95,10 @@ class Planner(nn.Module):
         self.n_context = 1 + self.fusion.n_tokens
         self.head = HEADS[cfg.head](cfg.decoder, cfg.mlp_head, d, self.n_context, cfg.t_future)
         self.waypoint_scale = cfg.waypoint_scale
+        self.road_aux = None
+        if cfg.road_aux.channels:  # PlannerConfig checks that the fusion has road tokens
+            self.road_aux = RoadOccupancyHead(cfg.road_aux.channels, cfg.road_tokenizer.n_tokens, d,
+                                              self.fusion.ego_size)
         init_weights(self)
 
     def encode_road(self, rsu_bev: torch.Tensor | None) -> RoadFeatures | None:
@@ -112,6 +120,9 @@ class Planner(nn.Module):
         types = torch.cat([streams.types.new_full((1,), TARGET), streams.types])  # (S_c,)
         with torch.autocast(context.device.type, enabled=False):  # waypoints in fp32 under mixed precision
             head = self.head(context.float(), mask, types)
+        occupancy = None
+        if self.road_aux is not None:
+            occupancy = self.road_aux(streams.tokens[:, streams.types == ROAD])  # (B, n, h, w)
         return PlannerOutput(
             waypoints=head.waypoints * self.waypoint_scale,
             router_logits=streams.router_logits,
@@ -122,6 +133,7 @@ class Planner(nn.Module):
             token_types=types,
             modes=None if head.modes is None else head.modes * self.waypoint_scale,
             mode_logits=head.mode_logits,
+            road_occupancy=occupancy,
         )
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -131,7 +143,8 @@ class Planner(nn.Module):
         MLP head). ``router``: the MoE gate linears of every tokenizer (empty without MoE). PPO fine-tunes
         these two. The rest: ``encoder`` (BEV encoders), ``motion`` (MotionNetworks), ``tokenizer``
         (tokenizers without their gates), ``condition`` (target / command / speed embedding), ``fusion``
-        (what the fusion strategy adds: RSU age embedding, perception-stage weights).
+        (what the fusion strategy adds: RSU age embedding, perception-stage weights), ``aux`` (the
+        road-occupancy head, trained by imitation only; empty without ``road_aux``).
         """
         owners: list[tuple[str, nn.Module]] = [("decoder", self.head), ("condition", self.condition)]
         for m in self.fusion.modules():
@@ -144,8 +157,10 @@ class Planner(nn.Module):
             elif isinstance(m, FlexibleTokenizer):
                 owners.append(("tokenizer", m))
         owners.append(("fusion", self.fusion))
+        if self.road_aux is not None:
+            owners.append(("aux", self.road_aux))
         groups: dict[str, list[nn.Parameter]] = {
-            k: [] for k in ("decoder", "router", "encoder", "motion", "tokenizer", "condition", "fusion")
+            k: [] for k in ("decoder", "router", "encoder", "motion", "tokenizer", "condition", "fusion", "aux")
         }
         seen: set[int] = set()
         for group, module in owners:

@@ -63,6 +63,23 @@ def test_a_planner_with_several_plans_trains_and_logs_its_modes(data, tmp_path):
     assert planner.head.n_modes == 3
 
 
+def test_a_planner_with_the_road_occupancy_head_trains_it_and_reports_it(data, tmp_path):
+    imitate(_cfg(max_steps=3, model=["tiny", "road_aux"]), out=tmp_path, data=data)
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    for key in ("train/road_aux", "val/road_aux/vrus_recall", "val/road_aux/vehicles_precision"):
+        assert key in header, key
+    planner, _ = planner_from_checkpoint(tmp_path / "best.pt")
+    assert planner.road_aux is not None and planner.cfg.road_aux.channels == ["vehicles", "vrus"]
+    ds = ExpertDataset(data)
+    batch = collate([ds[i] for i in range(8)])
+    feats = torch.zeros(6, 4), torch.ones(4)
+    off = replace(ImitateConfig().loss, road_aux_weight=0.0)
+    _, parts, _ = Objective(planner, off, *feats, {"ego": 3, "road": 3})(batch, 0.0)
+    assert "train/road_aux" not in parts  # weight 0: the head is not trained
+    _, parts, _ = Objective(planner, ImitateConfig().loss, *feats, {"ego": 3, "road": 3})(batch, 0.0)
+    assert float(parts["train/road_aux"]) > 0
+
+
 def test_loss_decreases_when_overfitting_a_fixed_batch(data):
     torch.manual_seed(0)
     ds = ExpertDataset(data, min_future=10)

@@ -101,7 +101,9 @@ class MotionConfig:
     (stride rule as :class:`EncoderConfig`). A final T x 1 x 1 conv folds the T frames into
     ``out_channels`` maps (the paper's 256 x H' x W'). ``occupancy``: raster channel names appended to
     the features as the occupancy maps O (area-pooled to the feature grid); each must exist in the
-    stream's channel list (``spaces.EGO_CHANNELS`` / ``spaces.RSU_CHANNELS``).
+    stream's channel list (``spaces.EGO_CHANNELS`` / ``spaces.RSU_CHANNELS``). ``max_pool``: the occupancy
+    layers pooled by max instead of area, so a road user smaller than a cell keeps its full value (binary
+    object layers only: ``vehicles``, ``vrus``).
     """
 
     variant: str = "2plus1d"
@@ -111,9 +113,16 @@ class MotionConfig:
     occupancy: list[str] = field(
         default_factory=lambda: ["drivable", "vehicles", "vrus", "visibility", "vx", "vy"]
     )
+    max_pool: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _choice("MotionConfig", "variant", self.variant, MOTION_VARIANTS)
+        for ch in self.max_pool:
+            _choice("MotionConfig", "max_pool", ch, OBJECT_CHANNELS)
+            if ch not in self.occupancy:
+                raise ValueError(f"MotionConfig.max_pool has {ch!r}, which is not in occupancy {list(self.occupancy)}")
+        if len(set(self.max_pool)) != len(self.max_pool):
+            raise ValueError(f"MotionConfig.max_pool = {list(self.max_pool)!r} names a channel twice")
         _strides("MotionConfig", self.channels, self.strides)
         _positive("MotionConfig", "out_channels", self.out_channels)
 

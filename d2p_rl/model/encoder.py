@@ -51,21 +51,37 @@ class BEVEncoder(nn.Module):
 
 
 class Occupancy(nn.Module):
-    """Selects the named raster layers and area-pools them to the feature grid:
-    (B, T, C_raw, H, W) -> (B, T, n_occ, H / factor, W / factor)."""
+    """Selects the named raster layers and pools them to the feature grid:
+    (B, T, C_raw, H, W) -> (B, T, n_occ, H / factor, W / factor).
 
-    def __init__(self, channel_names: Sequence[str], selected: Sequence[str], factor: int) -> None:
+    Area pooling by default (the share of each cell a layer covers); the layers named in ``max_pool`` are
+    max-pooled instead, so a road user smaller than a cell keeps its full value there (a pedestrian, one 1 m
+    pixel of the RSU raster, is 1/16 of a 4 m cell when area-pooled).
+    """
+
+    def __init__(self, channel_names: Sequence[str], selected: Sequence[str], factor: int,
+                 max_pool: Sequence[str] = ()) -> None:
         super().__init__()
+        selected = list(selected)
         self.register_buffer(
             "index",
             torch.tensor([list(channel_names).index(c) for c in selected], dtype=torch.long),
             persistent=False,
         )
+        # raster index of each max-pooled layer, and its position among the selected ones
+        self.register_buffer("max_index", torch.tensor([list(channel_names).index(c) for c in max_pool],
+                                                       dtype=torch.long), persistent=False)
+        self.register_buffer("max_pos", torch.tensor([selected.index(c) for c in max_pool], dtype=torch.long),
+                             persistent=False)
         self.factor = factor
         self.out_channels = len(selected)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, T, C, H, W = x.shape
-        pooled = F.avg_pool2d(x.reshape(B * T, C, H, W), self.factor)  # (B*T, C, h, w)
+        flat = x.reshape(B * T, C, H, W)  # (B*T, C, H, W)
+        pooled = F.avg_pool2d(flat, self.factor)  # (B*T, C, h, w)
         occ = pooled.index_select(1, self.index)  # (B*T, n_occ, h, w): select after pooling, 16x less copying
+        if self.max_index.numel():
+            peak = F.max_pool2d(flat.index_select(1, self.max_index), self.factor)  # (B*T, n_max, h, w)
+            occ = occ.index_copy(1, self.max_pos, peak)  # (B*T, n_occ, h, w)
         return occ.reshape(B, T, *occ.shape[1:])  # (B, T, n_occ, h, w)

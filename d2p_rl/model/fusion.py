@@ -88,13 +88,14 @@ class Stream(nn.Module):
         channel_names: Sequence[str],
         occupancy: Sequence[str],
         purify: nn.Module,
+        max_pool: Sequence[str] = (),
     ) -> None:
         super().__init__()
         self.encoder = BEVEncoder(cfg_encoder, len(channel_names))
         factor = 1
         for s in cfg_encoder.strides:
             factor *= s
-        self.occupancy = Occupancy(channel_names, occupancy, factor)
+        self.occupancy = Occupancy(channel_names, occupancy, factor, max_pool)
         self.purify = purify
         self.out_channels = self.encoder.out_channels + self.occupancy.out_channels
 
@@ -132,7 +133,8 @@ class EgoStream(nn.Module):
         super().__init__()
         sizes = _grid_sizes(cfg)
         self.stream = Stream(
-            cfg.ego_encoder, spaces.EGO_CHANNELS, cfg.ego_motion.occupancy, NoPurification(cfg.purify, 0)
+            cfg.ego_encoder, spaces.EGO_CHANNELS, cfg.ego_motion.occupancy, NoPurification(cfg.purify, 0),
+            cfg.ego_motion.max_pool,
         )
         self.motion = MotionNetwork(cfg.ego_motion, self.stream.out_channels, cfg.t_hist)
         self.tokenizer = FlexibleTokenizer(
@@ -151,6 +153,7 @@ def road_stream(cfg: PlannerConfig) -> Stream:
         spaces.RSU_CHANNELS,
         cfg.road_motion.occupancy,
         PURIFIERS[cfg.purify.kind](cfg.purify, cfg.road_encoder.channels[-1]),
+        cfg.road_motion.max_pool,
     )
 
 

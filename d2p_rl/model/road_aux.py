@@ -26,14 +26,13 @@ def occupancy_target(rsu_bev: torch.Tensor, pose: torch.Tensor, index: torch.Ten
                      warp: PoseWarp) -> torch.Tensor:
     """(B, n, h, w) float in {0, 1}: which cells of the ego grid at ``size`` hold a set pixel of the RSU layers
     ``index`` (n,) in the newest RSU frame of ``rsu_bev`` (B, T, C, H, W) uint8, warped with ``pose`` (B, 3)
-    (``rsu_pose``) into the ego raster grid (``warp``: nearest) and max-pooled to ``size``."""
+    (``rsu_pose``) into the ego raster grid (``warp``: nearest) and max-pooled to ``size`` (which must divide
+    the ego raster: :class:`RoadOccupancyHead` checks it when built)."""
     B = rsu_bev.shape[0]
     frame = rsu_bev[:, -1].index_select(1, index).float()  # (B, n, H_r, W_r)
     H, W = spaces.EGO_GRID.height, spaces.EGO_GRID.width
     ego = warp(frame, pose.float(), (H, W))  # (B, n, H, W) in the ego raster grid
     h, w = size
-    if H % h or W % w:
-        raise ValueError(f"road_aux: the {h} x {w} head grid must divide the {H} x {W} ego raster")
     return (F.max_pool2d(ego, (H // h, W // w)) > 0).to(frame.dtype).reshape(B, -1, h, w)  # (B, n, h, w)
 
 
@@ -45,6 +44,10 @@ class RoadOccupancyHead(nn.Module):
 
     def __init__(self, channels: Sequence[str], n_tokens: int, d: int, size: tuple[int, int]) -> None:
         super().__init__()
+        H, W = spaces.EGO_GRID.height, spaces.EGO_GRID.width
+        if H % size[0] or W % size[1]:
+            raise ValueError(f"PlannerConfig.road_aux: the {size[0]} x {size[1]} ego motion grid must divide the "
+                             f"{H} x {W} ego raster; pick ego_encoder / ego_motion strides that do")
         self.size = tuple(size)
         self.n = len(channels)
         self.register_buffer(

@@ -507,8 +507,7 @@ class Objective(nn.Module):
             loss = loss + cfg.mode_weight * mode_ce
             parts["train/mode_ce"] = mode_ce.detach()
         if out.road_occupancy is not None and cfg.road_aux_weight > 0:
-            valid, pose = rsu_link(obs)  # (B,), (B, 3): the link the road tokens were made from
-            occ_target = self.planner.road_aux.target(obs["rsu_bev"], pose)  # (B, n, h, w)
+            occ_target, valid = self.planner.road_aux.label(obs)  # (B, n, h, w), (B,) after rsu_dropout
             aux = occupancy_bce(out.road_occupancy, occ_target, valid)
             loss = loss + cfg.road_aux_weight * aux
             parts["train/road_aux"] = aux.detach()
@@ -573,8 +572,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         if centres is not None:
             labels_all.append(cluster_labels(batch["curvature"], centres, scale, soft=False).cpu())
         if out.road_occupancy is not None:
-            valid, pose = rsu_link(batch)
-            counts = occupancy_counts(out.road_occupancy, planner.road_aux.target(batch["rsu_bev"], pose), valid)
+            counts = occupancy_counts(out.road_occupancy, *planner.road_aux.label(batch))
             occ_counts = counts.cpu() if occ_counts is None else occ_counts + counts.cpu()
     planner.train()
     ade, fde, scen = torch.cat(ade_all), torch.cat(fde_all), torch.cat(scen_all)

@@ -12,13 +12,14 @@ features go through) and max-pooled to the head's cells.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from d2p_rl import spaces
+from d2p_rl.model.fusion import rsu_link
 from d2p_rl.model.warp import PoseWarp
 
 
@@ -65,3 +66,9 @@ class RoadOccupancyHead(nn.Module):
     def target(self, rsu_bev: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """The head's label for a batch: :func:`occupancy_target` of its RSU layers at its cells."""
         return occupancy_target(rsu_bev, pose, self.index, self.size, self.warp)
+
+    def label(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(target (B, n, h, w), valid (B,)) of a batch of observations, from the RSU link the road tokens were
+        made from (``rsu_link``: the pose zeroed where the message is invalid); the loss and validation use it."""
+        valid, pose = rsu_link(obs)
+        return self.target(obs["rsu_bev"], pose), valid

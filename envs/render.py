@@ -3,11 +3,14 @@
 The scene is drawn in highway-env's screen convention (world +y points down the image), with the
 corner buildings, every vehicle and VRU, each connected vehicle's planned waypoints, the RSU's coverage,
 and the area hidden from ``vehicle_0`` shaded. With ``rasters: true`` the chosen vehicle's current ego
-raster and the RSU raster it received are drawn beside it.
+raster and the RSU raster it received are drawn beside it. ``trace.csv`` beside the video holds the state of
+every connected vehicle at every step (pose, speed, plan length, RSU message, route status), so that two
+renders of one episode (e.g. with the RSU cut, ``channel.packet_loss=1.0``) can be compared step by step.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -182,10 +185,33 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     return path
 
 
+TRACE_FIELDS = ("step", "time_s", "agent", "x", "y", "heading", "speed", "plan_length", "rsu_valid", "rsu_age",
+                "status", "infractions")
+
+
+def trace_rows(env: V2XParallelEnv, obs: dict, step: int) -> list[dict]:
+    """One row per connected vehicle still in the episode at ``step``: world pose [m, rad], speed [m/s], the
+    length of its last plan [m] (NaN before the first), whether the RSU message in its observation is new
+    and how old it is [s], and its route's status and infractions so far."""
+    rows = []
+    for a, v in env.vehicles.items():
+        if a not in obs:
+            continue  # its route ended on an earlier step
+        plan = v.plan
+        length = (float(np.linalg.norm(np.diff(np.vstack([np.zeros((1, 2)), plan]), axis=0), axis=1).sum())
+                  if plan is not None else float("nan"))
+        x, y, heading = pose_of(v.ego)
+        rows.append({"step": step, "time_s": round(step * S.POLICY_DT, 6), "agent": a, "x": x, "y": y,
+                     "heading": heading, "speed": float(v.ego.speed), "plan_length": length,
+                     "rsu_valid": int(obs[a]["rsu_valid"][0] > 0), "rsu_age": float(obs[a]["rsu_age"][0]),
+                     "status": v.score.status, "infractions": ";".join(v.score.infractions)})
+    return rows
+
+
 def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path | str | None = None) -> dict:
     """Run one episode of ``cfg.policy``, or of the planner in ``checkpoint`` driving every vehicle with its
     plans fused as ``cfg.ensemble`` says (as ``d2p-rl evaluate --checkpoint`` drives it), and write
-    ``episode.<format>``, ``config.yaml`` and ``summary.json`` to ``out``."""
+    ``episode.<format>``, ``trace.csv`` (:func:`trace_rows`), ``config.yaml`` and ``summary.json`` to ``out``."""
     if checkpoint is not None:
         from d2p_rl.imitation.policy import CheckpointPolicyFactory  # torch only when a planner drives
 
@@ -200,16 +226,22 @@ def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path 
     obs, _ = env.reset(seed=cfg.seed)
     policy.reset(env)
     frames = [compose(env, cfg, obs)]
+    trace = trace_rows(env, obs, 0)
     limit = cfg.max_steps or int(round(cfg.env.duration / S.POLICY_DT))
     with tqdm(total=limit, desc="render", unit="step") as bar:
-        for _ in range(limit):
+        for step in range(1, limit + 1):
             if not env.agents:
                 break
             obs, _, _, _, _ = env.step(policy.act(env, obs))
             frames.append(compose(env, cfg, obs))
+            trace += trace_rows(env, obs, step)
             bar.update()
     path = write_video(frames, out / f"episode.{cfg.format}", cfg.fps)
-    summary = {"path": str(path), "frames": len(frames), "scenario": env.scenario.name,
+    with open(out / "trace.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=TRACE_FIELDS)
+        writer.writeheader()
+        writer.writerows(trace)
+    summary = {"path": str(path), "trace": str(out / "trace.csv"), "frames": len(frames), "scenario": env.scenario.name,
                "policy": driver,
                "routes": {a: {"ds": v.score.ds, "rc": v.score.rc, "is": v.score.infraction_score,
                               "status": v.score.status} for a, v in env.vehicles.items()}}

@@ -226,23 +226,23 @@ def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path 
     obs, _ = env.reset(seed=cfg.seed)
     policy.reset(env)
     frames = [compose(env, cfg, obs)]
-    trace = trace_rows(env, obs, 0)
     limit = cfg.max_steps or int(round(cfg.env.duration / S.POLICY_DT))
-    with tqdm(total=limit, desc="render", unit="step") as bar:
+    # the trace is written as the episode runs (one flush per step): a killed render keeps the steps it ran
+    with open(out / "trace.csv", "w", newline="") as f, tqdm(total=limit, desc="render", unit="step") as bar:
+        trace = csv.DictWriter(f, fieldnames=TRACE_FIELDS)
+        trace.writeheader()
+        trace.writerows(trace_rows(env, obs, 0))
         for step in range(1, limit + 1):
             if not env.agents:
                 break
             obs, _, _, _, _ = env.step(policy.act(env, obs))
             frames.append(compose(env, cfg, obs))
-            trace += trace_rows(env, obs, step)
+            trace.writerows(trace_rows(env, obs, step))
+            f.flush()
             bar.update()
     path = write_video(frames, out / f"episode.{cfg.format}", cfg.fps)
-    with open(out / "trace.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=TRACE_FIELDS)
-        writer.writeheader()
-        writer.writerows(trace)
-    summary = {"path": str(path), "trace": str(out / "trace.csv"), "frames": len(frames), "scenario": env.scenario.name,
-               "policy": driver,
+    summary = {"path": str(path), "trace": str(out / "trace.csv"), "frames": len(frames),
+               "scenario": env.scenario.name, "policy": driver,
                "routes": {a: {"ds": v.score.ds, "rc": v.score.rc, "is": v.score.infraction_score,
                               "status": v.score.status} for a, v in env.vehicles.items()}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

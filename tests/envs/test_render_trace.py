@@ -4,10 +4,12 @@ import csv
 import json
 import math
 
+import pytest
+
 from d2p_rl.cli import main
 from d2p_rl.config import load_config
 from d2p_rl.envs.core import V2XParallelEnv
-from d2p_rl.envs.render import TRACE_FIELDS, RenderConfig
+from d2p_rl.envs.render import TRACE_FIELDS, RenderConfig, render_episode
 
 
 def _render(tmp_path, *overrides: str) -> tuple[list[dict], dict]:
@@ -51,3 +53,23 @@ def test_trace_shows_whether_the_rsu_message_arrived(tmp_path):
     assert {r["rsu_valid"] for r in cut} == {"0"} and {float(r["rsu_age"]) for r in cut} == {0.0}
     link, _ = _render(tmp_path / "link", "channel.packet_loss=0.0", "channel.latency_ms=0")
     assert {r["rsu_valid"] for r in link if int(r["step"]) > 0} == {"1"}
+
+
+def test_a_killed_render_keeps_the_steps_it_ran(tmp_path, monkeypatch):
+    step = V2XParallelEnv.step
+    calls = []
+
+    def dies_on_the_fourth_step(self, actions):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return step(self, actions)
+
+    monkeypatch.setattr(V2XParallelEnv, "step", dies_on_the_fourth_step)
+    cfg = load_config(RenderConfig, "render", "smoke")
+    with pytest.raises(KeyboardInterrupt):
+        render_episode(cfg, tmp_path)
+    with open(tmp_path / "trace.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted({int(r["step"]) for r in rows}) == [0, 1, 2, 3]
+    assert len(rows) == 4 * cfg.env.n_vehicles

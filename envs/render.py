@@ -197,9 +197,9 @@ def trace_rows(env: V2XParallelEnv, obs: dict, step: int) -> list[dict]:
     for a, v in env.vehicles.items():
         if a not in obs:
             continue  # its route ended on an earlier step
-        plan = v.plan
-        length = (float(np.linalg.norm(np.diff(np.vstack([np.zeros((1, 2)), plan]), axis=0), axis=1).sum())
-                  if plan is not None else float("nan"))
+        # [m] along the waypoints from the vehicle (the frame's origin)
+        length = float("nan") if v.plan is None else float(np.linalg.norm(np.diff(v.plan, axis=0, prepend=0.0),
+                                                                           axis=1).sum())
         x, y, heading = pose_of(v.ego)
         rows.append({"step": step, "time_s": round(step * S.POLICY_DT, 6), "agent": a, "x": x, "y": y,
                      "heading": heading, "speed": float(v.ego.speed), "plan_length": length,

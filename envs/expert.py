@@ -17,6 +17,8 @@ rule-based autopilot of carla_garage:
    two experts never wait for each other; but one that can no longer stop before the zone (it did not
    yield: a learned planner at its wheel) is yielded to like any other car, so that DAgger labels teach
    the right of way's holder to avoid a crash rather than to insist on its priority.
+   ``ignore`` plans as if the named kinds of road user (``vrus``, ``vehicles``) were not there: the label of a
+   counterfactual state with them erased from the rasters, which teaches a planner that they matter.
 
 It outputs the same 10 waypoints (0.2 s apart, ego frame) as any planner and drives through the env's
 PID follower, so its score is what a planner can reach.
@@ -24,7 +26,7 @@ PID follower, so its score is what a planner can reach.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
@@ -58,9 +60,29 @@ class ExpertConfig:
     # how conflicts are forecast (a name in FORECASTS): "route" along each road user's intended path
     # (privileged), "velocity" along its current velocity (observable)
     forecast: str = "route"
+    # kinds of road user (names in ROAD_USER_KINDS) planned as if they were not there: the counterfactual
+    # label of a state with them erased from the rasters (`collect counterfactual=...`)
+    ignore: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         check_choice("expert.forecast", self.forecast, list(FORECASTS))
+        for i, kind in enumerate(self.ignore):
+            check_choice(f"expert.ignore[{i}]", kind, list(ROAD_USER_KINDS))
+
+
+def is_vru(o) -> bool:
+    """A cyclist or pedestrian: drawn in the rasters' ``vrus`` layer."""
+    return isinstance(o, VulnerableRoadUser)
+
+
+def is_vehicle(o) -> bool:
+    """Any other road user (moving, parked, connected): drawn in the ``vehicles`` layer."""
+    return not isinstance(o, VulnerableRoadUser)
+
+
+ROAD_USER_KINDS = {"vrus": is_vru, "vehicles": is_vehicle}
+"""Road-user kind -> membership test; each name is also the raster layer the kind is drawn in
+(``spaces.EGO_CHANNELS`` / ``spaces.RSU_CHANNELS``), so erasing the layer erases exactly that kind."""
 
 
 def route_forecast(env, o, times: np.ndarray, ego_name: str | None) -> np.ndarray:
@@ -143,6 +165,9 @@ class ExpertPolicy:
         # the speed allowed now: every curve ahead reachable with comfortable braking
         v0 = float(np.min(np.sqrt(v_ref**2 + 2 * cfg.comfort_decel * np.maximum(sig - s0 - 3.0, 0.0))))
         others = self._others(env, agent)  # once per plan: leaders and conflicts examine the same road users
+        if cfg.ignore:
+            ignored = [ROAD_USER_KINDS[k] for k in cfg.ignore]
+            others = [o for o in others if not any(test(o) for test in ignored)]
         leaders = self._leaders(me, sig, pts, others)
         leaders += self._conflicts(env, agent, me, sig, pts, v, others)
         # roll IDM forward over the plan horizon; leaders keep their speed along the path

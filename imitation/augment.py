@@ -24,6 +24,14 @@ optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws 
   the road stream. The whole-window blackout hides ~86 % of the object pixels of a sample and drove 14 DS
   worse (README, session 15); a real occlusion hides one object and what is behind it.
 
+- Counterfactual erasure (``ImitateConfig.counterfactual_rate``, :func:`erase_kind`): every road user of one
+  kind (``vrus`` or ``vehicles``, the data's ``collect counterfactual=...``) is erased from both rasters, in
+  every frame, and the sample is trained on the expert's plan from the same state as if they were not there
+  (``cf_waypoints``). The planner then sees the same speed, route and history with two different labels, one
+  per scene, so the only way to fit both is to read the road users: the cure for a planner whose plans do
+  not move when a pedestrian on its path is erased (README, session 30; the causal-confusion problem of
+  imitation, de Haan et al., NeurIPS 2019). Unlike the blackouts this hides nothing the label reacts to.
+
 A third, on the ego state rather than the streams:
 
 - Speed dropout (``ImitateConfig.speed_dropout``): the sample's ``speed`` input reads 0. A planner conditioned
@@ -54,6 +62,7 @@ RSU_DROPOUT_STREAM = 0x52535544  # the random streams of augment_mask, one per a
 EGO_BLACKOUT_STREAM = 0x45474F42
 SPEED_DROPOUT_STREAM = 0x53504544
 EGO_SHADOW_STREAM = 0x53484457
+COUNTERFACTUAL_STREAM = 0x43465841
 
 OBJECT_CHANNELS = ("vehicles", "vrus")  # ego layers a blackout clears to 0
 VELOCITY_CHANNELS = ("vx", "vy")  # ... and sets to the code of "no object" (envs.raster.VELOCITY_ZERO)
@@ -104,6 +113,25 @@ def black_out(bev: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
     Returns a new tensor."""
     hide = region[:, None, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, 1, C, H, W)
     return torch.where(hide, _FILL.to(bev.device)[:, None, None], bev)  # (B, T, C, H, W)
+
+
+def erase_kind(bev: torch.Tensor, channels: tuple[str, ...], kind: str, hit: torch.Tensor) -> torch.Tensor:
+    """Rasters (B, T, C, H, W) uint8 whose ``channels`` name their C layers, with every road user of ``kind``
+    (the name of its layer: ``vrus`` or ``vehicles``) erased from the samples of ``hit`` (B,) bool, in every
+    frame: the layer 0 and the velocity layers "no object" at its pixels; everything else stays (a pixel the
+    two kinds share keeps the other's occupancy, not its velocity). Returns a new tensor."""
+    k, vx, vy = (channels.index(c) for c in (kind, "vx", "vy"))
+    drawn = (bev[:, :, k] > 0) & hit.to(bev.device)[:, None, None, None]  # (B, T, H, W)
+    out = bev.clone()
+    out[:, :, k] = out[:, :, k].masked_fill(drawn, 0)
+    for c in (vx, vy):
+        out[:, :, c] = out[:, :, c].masked_fill(drawn, VELOCITY_ZERO)
+    return out
+
+
+def shows_kind(bev: torch.Tensor, channels: tuple[str, ...], kind: str) -> torch.Tensor:
+    """(B,) bool: the rasters (B, T, C, H, W) draw a road user of ``kind`` in some frame."""
+    return (bev[:, :, channels.index(kind)] > 0).flatten(1).any(1)
 
 
 @dataclass

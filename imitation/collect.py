@@ -40,6 +40,7 @@ from d2p_rl.config import ConfigError, check_choice, check_range, to_dict, to_ya
 from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
+from d2p_rl.envs.expert import ROAD_USER_KINDS, ExpertConfig
 from d2p_rl.envs.policies import POLICIES
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS
@@ -110,6 +111,10 @@ class CollectConfig:
     contrast: str = ""  # a second policy (a name in POLICIES, e.g. expert_ego) that plans from every recorded
     # state beside `policy`; each frame stores contrast_gap, the mean distance between the two plans [m] (0 when
     # ""). With expert_ego it marks the states where what only the RSU shows changes the expert's plan.
+    # a kind of road user (a name in envs.expert.ROAD_USER_KINDS: vrus, vehicles) that a second copy of `policy`
+    # (an expert) plans from every recorded state as if it were not there: cf_waypoints, the label of the same
+    # state with that kind erased from both rasters (training: counterfactual_rate). "" = none
+    counterfactual: str = ""
     driver: str = ""  # DAgger: a planner checkpoint that drives while `policy` labels ("" = `policy` drives)
     driver_mix: float = 0.3  # DAgger: probability that a vehicle's segment (perturb.segment) is driven by `policy`
     driver_ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # DAgger: the
@@ -138,6 +143,12 @@ class CollectConfig:
             if self.labels != "plan":
                 raise ConfigError(f"contrast={self.contrast!r} needs labels=plan: the gap is between two plans "
                                   "from the same state")
+        if self.counterfactual:
+            check_choice("counterfactual", self.counterfactual, list(ROAD_USER_KINDS))
+            if self.labels != "plan":
+                raise ConfigError(f"counterfactual={self.counterfactual!r} needs labels=plan: its label is the "
+                                  "policy's plan from the same state without those road users")
+            counterfactual_policy(self.policy, self.counterfactual)  # fails here on a policy that cannot ignore
         check_range("driver_mix", self.driver_mix, 0.0, 1.0)
         check_range("workers", self.workers, 1, 64)
         if self.driver:
@@ -149,6 +160,16 @@ class CollectConfig:
         if self.labels == "future" and self.perturb.prob > 0:
             raise ConfigError("perturb.prob > 0 needs labels=plan: with labels=future the perturbed motion "
                               "would be recorded as the demonstration (set perturb.prob=0 or labels=plan)")
+
+
+def counterfactual_policy(policy: str, kind: str):
+    """A copy of the expert ``policy`` (a name in POLICIES) that plans as if no road user of ``kind`` existed."""
+    base = POLICIES[policy]()
+    if not isinstance(getattr(base, "cfg", None), ExpertConfig):
+        experts = [n for n in POLICIES if isinstance(getattr(POLICIES[n](), "cfg", None), ExpertConfig)]
+        raise ConfigError(f"counterfactual={kind!r} needs an expert policy that can ignore road users; policy="
+                          f"{policy!r} is not one (use one of: {', '.join(experts)})")
+    return type(base)(dataclasses.replace(base.cfg, ignore=[*base.cfg.ignore, kind]))
 
 
 def _check_interval(name: str, value: list[float], lo: float, hi: float | None) -> None:
@@ -375,6 +396,10 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
     if contrast is not None:
         contrast.reset(env)
     contrast_plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
+    counterfactual = counterfactual_policy(cfg.policy, cfg.counterfactual) if cfg.counterfactual else None
+    if counterfactual is not None:
+        counterfactual.reset(env)
+    cf_plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     record(obs)
     while env.agents:
         actions = policy.act(env, obs)
@@ -385,6 +410,10 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
             for a, wp in contrast.act(env, obs).items():
                 if a in env.vehicles:
                     contrast_plans[a][env.step_count] = np.asarray(wp, np.float32).copy()
+        if counterfactual is not None:  # the same state without one kind of road user; it never drives
+            for a, wp in counterfactual.act(env, obs).items():
+                if a in env.vehicles:
+                    cf_plans[a][env.step_count] = np.asarray(wp, np.float32).copy()
         driven = perturber(env.step_count, {a: w for a, w in actions.items() if a in env.vehicles})
         if mixer is not None:  # the learner plans only for the vehicles it drives this step
             learning = mixer.learner_agents(env.step_count, driven)
@@ -418,6 +447,12 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         parts["contrast_gap"].append(np.where(both, dist, 0.0).astype(np.float32))
         parts["contrast_waypoints"].append(other)
         parts["contrast_valid"].append(other_valid)
+        cf, cf_valid = plan_labels(cf_plans[a], n)  # all invalid without a counterfactual
+        both = valid[:, 0] & cf_valid[:, 0]
+        dist = np.linalg.norm(wps.astype(np.float64) - cf.astype(np.float64), axis=-1).mean(-1)  # (L,) [m]
+        parts["cf_gap"].append(np.where(both, dist, 0.0).astype(np.float32))
+        parts["cf_waypoints"].append(cf)
+        parts["cf_valid"].append(cf_valid)
         sc = env.vehicles[a].score
         for key, value in (("status", STATUS[sc.status]), ("ds", sc.ds), ("rc", sc.rc),
                            ("is", sc.infraction_score), ("offset", offset), ("length", n)):
@@ -507,7 +542,8 @@ def _schema(labels: str) -> dict:
                    "vehicle": ["int8", []], "step": ["int16", []], "waypoints": ["float32", [F, 2]],
                    "waypoints_valid": ["bool", [F]], "curvature": ["float32", [len(CURVATURE_FEATURES)]],
                    "contrast_gap": ["float32", []], "contrast_waypoints": ["float32", [F, 2]],
-                   "contrast_valid": ["bool", [F]]},
+                   "contrast_valid": ["bool", [F]], "cf_gap": ["float32", []], "cf_waypoints": ["float32", [F, 2]],
+                   "cf_valid": ["bool", [F]]},
         "routes": {"status": ["uint8", []], "ds": ["float32", []], "rc": ["float32", []], "is": ["float32", []],
                    "offset": ["int64", []], "length": ["int64", []]},
         "history": T, "future": F, "policy_dt": S.POLICY_DT,
@@ -517,6 +553,9 @@ def _schema(labels: str) -> dict:
                         "(0: no contrast policy, or a frame without a plan)",
         "contrast_waypoints": "the contrast policy's plan from the same state, as waypoints (zeros and False in "
                               "contrast_valid without a contrast policy or a plan)",
+        "cf_waypoints": "the counterfactual plan: the policy's plan from the same state as if the road users of "
+                        "the config's counterfactual kind were not there (zeros and False in cf_valid without "
+                        "one); cf_gap: its mean L2 [m] from the label plan",
     }
 
 

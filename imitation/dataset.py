@@ -47,6 +47,11 @@ contrast_waypoints  float32    [10, 2]     the ``contrast`` policy's plan from t
                                            and in datasets written before the field)
 contrast_valid      bool       [10]        False where there is no contrast plan (no contrast policy, the
                                            terminal frame, datasets written before the field)
+cf_gap              float32    []          [m] mean distance between the label plan and the counterfactual plan
+cf_waypoints        float32    [10, 2]     the labelling expert's plan from the same state as if the road users
+                                           of the collect config's ``counterfactual`` kind were not there (zeros
+                                           without one, and in datasets written before the field)
+cf_valid            bool       [10]        False where there is no counterfactual plan
 ==================  =========  ==========  =========================================================
 
 ``routes``: ``status`` uint8 (``d2p_rl.envs.scoring.STATUS`` code of how the route ended), ``ds``, ``rc``,
@@ -97,10 +102,12 @@ MAX_VEHICLES = 4  # route_id = episode * MAX_VEHICLES + vehicle (EnvConfig allow
 CURVATURE_FEATURES = ("kappa_near", "kappa_far", "yaw_change", "length")
 MIN_ARC = 1.0  # [m] floor of the arc length in kappa: a standing vehicle has curvature ~0, not noise / 0
 FLOAT_KEYS = ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed")
-LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", "contrast_gap", "contrast_waypoints", "contrast_valid")
+LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", "contrast_gap", "contrast_waypoints", "contrast_valid",
+              "cf_gap", "cf_waypoints", "cf_valid")
 # frame keys added after FORMAT_VERSION 1, with their dtype and per-frame shape: zeros where a dataset lacks them
 OPTIONAL_KEYS = {"contrast_gap": (torch.float32, ()), "contrast_waypoints": (torch.float32, (S.T_FUTURE, 2)),
-                 "contrast_valid": (torch.bool, (S.T_FUTURE,))}
+                 "contrast_valid": (torch.bool, (S.T_FUTURE,)), "cf_gap": (torch.float32, ()),
+                 "cf_waypoints": (torch.float32, (S.T_FUTURE, 2)), "cf_valid": (torch.bool, (S.T_FUTURE,))}
 
 
 def episode_dir(root: Path, index: int) -> Path:

@@ -42,6 +42,7 @@ from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_stric
 from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.augment import (
+    COUNTERFACTUAL_STREAM,
     EGO_BLACKOUT_STREAM,
     EGO_SHADOW_STREAM,
     RSU_DROPOUT_STREAM,
@@ -50,8 +51,10 @@ from d2p_rl.imitation.augment import (
     augment_mask,
     augment_pick,
     black_out,
+    erase_kind,
     footprint,
     shadow_regions,
+    shows_kind,
     zero_where,
 )
 from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
@@ -231,6 +234,11 @@ class ImitateConfig:
     # speed-conditioned imitation, Codevilla et al. 2019; ChauffeurNet's past-motion dropout). 0 = off
     # (0.5 and 0.2 drove 14-17 DS worse, standing still: README, session 19).
     speed_dropout: float = 0.0
+    # probability that a training sample whose rasters draw a road user of the data's counterfactual kind
+    # (`collect counterfactual=vrus`) has every one of that kind erased from both streams and is trained on the
+    # expert's plan as if they were not there (cf_waypoints; imitation/augment.py): the same speed and route
+    # with two labels, so the planner must read those road users (README, session 30). 0 = off
+    counterfactual_rate: float = 0.0
     # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
     # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)
     ema: float = 0.0
@@ -257,6 +265,7 @@ class ImitateConfig:
         check_range("rsu_dropout", self.rsu_dropout, 0.0, 1.0)
         check_range("ego_blackout", self.ego_blackout, 0.0, 1.0)
         check_range("speed_dropout", self.speed_dropout, 0.0, 1.0)
+        check_range("counterfactual_rate", self.counterfactual_rate, 0.0, 1.0)
         check_range("ema", self.ema, 0.0, 0.9999)
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
@@ -430,9 +439,10 @@ class Objective(nn.Module):
 
     def __init__(self, planner: nn.Module, cfg: LossConfig, centres: torch.Tensor, scale: torch.Tensor,
                  top_k: dict[str, int], precision: str = "fp32", scenario_weight: torch.Tensor | None = None,
-                 shadow: ShadowConfig | None = None) -> None:
+                 shadow: ShadowConfig | None = None, counterfactual_kind: str = "") -> None:
         super().__init__()
         self.planner, self.cfg, self.top_k = planner, cfg, top_k
+        self.counterfactual_kind = counterfactual_kind  # the data's `collect counterfactual` ("" = none)
         self.shadow = shadow or ShadowConfig()
         self.bf16 = precision == "bf16"
         self.register_buffer("centres", centres)
@@ -442,16 +452,27 @@ class Objective(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor], lam_router: float, rsu_drop: torch.Tensor | None = None,
                 ego_blackout: torch.Tensor | None = None, speed_drop: torch.Tensor | None = None,
-                shadow_pick: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
+                shadow_pick: torch.Tensor | None = None,
+                counterfactual: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, Any]:
         """``rsu_drop`` (B,) bool: samples whose RSU stream is removed (``rsu_valid`` := 0, which masks
         every road token exactly), the RSU-dropout augmentation. ``ego_blackout`` (B,) bool: samples whose own
         raster is made occluded inside the RSU window (:func:`~d2p_rl.imitation.augment.black_out`); only
         those whose RSU message is still valid after ``rsu_drop`` are touched. ``speed_drop`` (B,) bool: samples
         whose ``speed`` input reads 0 (the loss weights still use the true speed). ``shadow_pick`` (B,) float:
         finite for the samples that get an ego shadow (:func:`~d2p_rl.imitation.augment.shadow_regions`, which
-        road user it picks), NaN for the others; only samples whose RSU message is still valid are touched."""
+        road user it picks), NaN for the others; only samples whose RSU message is still valid are touched.
+        ``counterfactual`` (B,) bool: samples drawn for the counterfactual erasure; those whose rasters draw a
+        road user of ``counterfactual_kind`` and that have a counterfactual plan lose every one of that kind from
+        both streams (:func:`~d2p_rl.imitation.augment.erase_kind`) and train on ``cf_waypoints``."""
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
+        erased = None
+        if counterfactual is not None and self.counterfactual_kind:
+            kind = self.counterfactual_kind
+            shown = shows_kind(obs["bev"], S.EGO_CHANNELS, kind) | shows_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind)
+            erased = counterfactual.to(shown.device) & batch["cf_valid"][:, 0] & shown  # (B,)
+            obs["bev"] = erase_kind(obs["bev"], S.EGO_CHANNELS, kind, erased)  # (B, T, C, H, W)
+            obs["rsu_bev"] = erase_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind, erased)  # (B, T, C', H', W')
         if rsu_drop is not None:
             obs["rsu_valid"] = zero_where(obs["rsu_valid"], rsu_drop)
         if ego_blackout is not None:
@@ -479,6 +500,11 @@ class Objective(nn.Module):
             target_valid = torch.where(swap[:, None], batch["contrast_valid"], target_valid)
             if critical is not None:  # the other half of an RSU-critical state weighs as much
                 critical = critical | (swap & (batch["contrast_gap"] >= cfg.contrast_threshold))
+        if erased is not None:  # the erased scene's label; its contrast gap was measured on the scene with them
+            target = torch.where(erased[:, None, None], batch["cf_waypoints"], target)
+            target_valid = torch.where(erased[:, None], batch["cf_valid"], target_valid)
+            if critical is not None:
+                critical = critical & ~erased
         factors = [] if self.scenario_weight is None else [self.scenario_weight[batch["scenario"]]]  # (B,) each
         if critical is not None:
             factors.append(torch.where(critical, cfg.contrast_weight, 1.0))
@@ -513,6 +539,8 @@ class Objective(nn.Module):
             parts["train/road_aux"] = aux.detach()
         if shadowed is not None:
             parts["augment/shadowed"] = shadowed  # share of the batch's samples that got a shadow
+        if erased is not None:
+            parts["augment/counterfactual"] = erased.float().mean()  # share of the batch trained erased
         return loss, parts, out
 
 
@@ -761,6 +789,13 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                               f"(collect contrast=expert_ego, since session 26); {', '.join(lacking)} lacks them "
                               "(set loss.label_without_rsu=expert or collect again with contrast)")
     critical_threshold = cfg.loss.contrast_threshold if contrast else None  # val/ade/rsu_critical when not None
+    kinds = {str(d.root): d.manifest.get("config", {}).get("counterfactual", "") for d in parts}
+    counterfactual_kind = next(iter(kinds.values()))
+    if cfg.counterfactual_rate > 0 and (not counterfactual_kind or len(set(kinds.values())) > 1):
+        raise ConfigError(f"counterfactual_rate={cfg.counterfactual_rate} needs every dataset collected with one "
+                          f"counterfactual kind (collect counterfactual=vrus or vehicles); found "
+                          f"{', '.join(f'{r}: {k or None}' for r, k in kinds.items())} (set "
+                          "counterfactual_rate=0 or collect again with counterfactual)")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
     if cfg.in_memory:
@@ -796,7 +831,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
     precision = resolve_precision(cfg.precision, device)
     objective = Objective(planner, cfg.loss, centres, scale, top_k, precision, scenario_weight,
-                          cfg.shadow).to(device)
+                          cfg.shadow, counterfactual_kind if cfg.counterfactual_rate > 0 else "").to(device)
     model: nn.Module = objective
     if ddp.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
@@ -865,7 +900,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 blind = _local_draw(len(b), cfg.ego_blackout, cfg.seed, step, EGO_BLACKOUT_STREAM, rank_slice)
                 no_speed = _local_draw(len(b), cfg.speed_dropout, cfg.seed, step, SPEED_DROPOUT_STREAM, rank_slice)
                 shade = _local_draw(len(b), cfg.shadow.p, cfg.seed, step, EGO_SHADOW_STREAM, rank_slice, augment_pick)
-                loss, parts, pout = model(batch, lam, drop, blind, no_speed, shade)
+                erase = _local_draw(len(b), cfg.counterfactual_rate, cfg.seed, step, COUNTERFACTUAL_STREAM, rank_slice)
+                loss, parts, pout = model(batch, lam, drop, blind, no_speed, shade, erase)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = (torch.nn.utils.clip_grad_norm_(planner.parameters(), cfg.optim.grad_clip, foreach=True)

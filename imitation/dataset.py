@@ -376,8 +376,8 @@ def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
     mem["rsu_bev"][total] = 0
     starts, row = [], 0
     for f, n in zip(frames, lengths):
-        for key, value in f.items():
-            mem[key][row:row + n] = value
+        for key in mem:  # the first episode's keys: a field only later episodes have (newer code) is left out
+            mem[key][row:row + n] = f[key]
         starts.append(row)
         row += n
     first = 0

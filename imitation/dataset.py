@@ -371,12 +371,13 @@ def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
     frames = [d._episode(k) for d, k in episodes]
     lengths = [len(f["step"]) for f in frames]
     total = sum(lengths)
+    common = set.intersection(*(set(f) for f in frames))  # a field some episodes lack (newer code wrote the others)
     mem = {key: torch.empty((total + (key == "rsu_bev"), *value.shape[1:]), dtype=value.dtype)
-           for key, value in frames[0].items()}
+           for key, value in frames[0].items() if key in common}
     mem["rsu_bev"][total] = 0
     starts, row = [], 0
     for f, n in zip(frames, lengths):
-        for key in mem:  # the first episode's keys: a field only later episodes have (newer code) is left out
+        for key in mem:
             mem[key][row:row + n] = f[key]
         starts.append(row)
         row += n

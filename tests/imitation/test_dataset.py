@@ -151,6 +151,19 @@ def test_batch_equals_collated_items(dataset_root, in_memory):
         ds.batch([len(ds)])
 
 
+def test_in_memory_frames_keep_the_fields_every_episode_has(dataset_root):
+    """A DAgger round written by newer code than the run's may store a field the older episodes lack: loading
+    both into memory keeps the common fields instead of failing, and batches stay those of the items."""
+    ds = ExpertDataset(dataset_root, exclude_status=(), min_future=0)
+    ds._episode(1)["from_newer_code"] = torch.zeros(len(ds._episode(1)["step"]))  # one episode only
+    ref = collate([ds[i] for i in range(len(ds))])
+    ds.load_into_memory()
+    assert "from_newer_code" not in ds._mem
+    got = ds.batch(np.arange(len(ds)))
+    for k in ref:
+        assert torch.equal(got[k], ref[k]), k
+
+
 def test_episode_subset_and_history_rows(dataset_root):
     ds = ExpertDataset(dataset_root, episodes=[2])
     assert ds.episode_indices == [2] and set(ds.episode.tolist()) == {2}

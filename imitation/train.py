@@ -108,6 +108,10 @@ class LossConfig:
     # (after rsu_dropout). 1 = off; other values need data collected with a contrast policy.
     contrast_weight: float = 1.0
     contrast_threshold: float = 0.5  # [m]
+    # L1 weight of the samples where the data's counterfactual kind of road user changes the expert's plan:
+    # cf_gap >= contrast_threshold (`collect counterfactual=vrus`), erased or not (counterfactual_rate), so
+    # both halves of such a state weigh alike. 1 = off; other values need data collected with a counterfactual.
+    counterfactual_weight: float = 1.0
     # L1 weight of the keyframes: samples whose expert plan starts from standstill or comes to a stop
     # (speed now vs the plan's end speed on either side of keyframe_speed; losses.keyframes). 1 = off.
     keyframe_weight: float = 1.0
@@ -150,6 +154,7 @@ class LossConfig:
             check_range(f"loss.scenario_weights.{name}", w, 0.0)
         check_range("loss.contrast_weight", self.contrast_weight, 0.0)
         check_range("loss.contrast_threshold", self.contrast_threshold, 0.0)
+        check_range("loss.counterfactual_weight", self.counterfactual_weight, 0.0)
         check_range("loss.keyframe_weight", self.keyframe_weight, 0.0)
         check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
         check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
@@ -159,6 +164,7 @@ class LossConfig:
         check_choice("loss.label_without_rsu", self.label_without_rsu, ["expert", "contrast"])
         if self.weight_combine == "max":  # a weight < 1 would be lifted back to 1 by any unmarked term
             weights = {"loss.contrast_weight": self.contrast_weight, "loss.keyframe_weight": self.keyframe_weight,
+                       "loss.counterfactual_weight": self.counterfactual_weight,
                        **{f"loss.scenario_weights.{k}": w for k, w in self.scenario_weights.items()}}
             low = {k: w for k, w in weights.items() if w < 1.0}
             if low:
@@ -508,6 +514,8 @@ class Objective(nn.Module):
         factors = [] if self.scenario_weight is None else [self.scenario_weight[batch["scenario"]]]  # (B,) each
         if critical is not None:
             factors.append(torch.where(critical, cfg.contrast_weight, 1.0))
+        if cfg.counterfactual_weight != 1.0:  # where that kind of road user changes the plan
+            factors.append(torch.where(batch["cf_gap"] >= cfg.contrast_threshold, cfg.counterfactual_weight, 1.0))
         if cfg.keyframe_weight != 1.0:
             key = keyframes(batch["speed"], target, target_valid, cfg.keyframe_speed, S.POLICY_DT,
                             cfg.keyframe_speed_change)  # (B,) of the plan trained on
@@ -791,11 +799,13 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     critical_threshold = cfg.loss.contrast_threshold if contrast else None  # val/ade/rsu_critical when not None
     kinds = {str(d.root): d.manifest.get("config", {}).get("counterfactual", "") for d in parts}
     counterfactual_kind = next(iter(kinds.values()))
-    if cfg.counterfactual_rate > 0 and (not counterfactual_kind or len(set(kinds.values())) > 1):
-        raise ConfigError(f"counterfactual_rate={cfg.counterfactual_rate} needs every dataset collected with one "
-                          f"counterfactual kind (collect counterfactual=vrus or vehicles); found "
-                          f"{', '.join(f'{r}: {k or None}' for r, k in kinds.items())} (set "
-                          "counterfactual_rate=0 or collect again with counterfactual)")
+    for name, value, neutral in (("counterfactual_rate", cfg.counterfactual_rate, 0.0),
+                                 ("loss.counterfactual_weight", cfg.loss.counterfactual_weight, 1.0)):
+        if value != neutral and (not counterfactual_kind or len(set(kinds.values())) > 1):
+            raise ConfigError(f"{name}={value} needs every dataset collected with one counterfactual kind "
+                              f"(collect counterfactual=vrus or vehicles); found "
+                              f"{', '.join(f'{r}: {k or None}' for r, k in kinds.items())} (set {name}={neutral:g} "
+                              "or collect again with counterfactual)")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
     if cfg.in_memory:

@@ -143,11 +143,45 @@ def test_the_objective_trains_the_erased_samples_on_the_counterfactual_plan(data
     torch.testing.assert_close(parts["augment/counterfactual"], torch.tensor(2 / 6))
 
 
+def test_counterfactual_weight_weights_both_halves_of_the_states_that_kind_changes(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(6)])
+    for key, channels in (("bev", S.EGO_CHANNELS), ("rsu_bev", S.RSU_CHANNELS)):
+        batch[key][:, :, channels.index("vrus")] = 0
+    batch["bev"][:3, :, S.EGO_CHANNELS.index("vrus"), 20:22, 30] = 255  # samples 0-2 show a pedestrian
+    batch["cf_waypoints"] = batch["waypoints"] + torch.tensor([1.0, 0.0])
+    batch["cf_valid"] = torch.ones(6, S.T_FUTURE, dtype=torch.bool)
+    batch["cf_gap"] = torch.tensor([1.0, 0.0, 1.0, 1.0, 0.0, 0.0])  # where the pedestrian changes the plan
+    drawn = torch.tensor([True, True, False, False, False, False])
+    erased = torch.tensor([True, True, False, False, False, False])
+    planner = build_planner(load_planner_config("tiny")).eval()
+    loss = replace(ImitateConfig().loss, counterfactual_weight=3.0)
+    with torch.no_grad():
+        _, parts, out = Objective(planner, loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3},
+                                  counterfactual_kind="vrus")(batch, 0.0, counterfactual=drawn)
+    target = torch.where(erased[:, None, None], batch["cf_waypoints"], batch["waypoints"])
+    per_sample = (out.waypoints - target).abs().sum(-1).mean(-1) / 2  # (B,)
+    w = torch.tensor([3.0, 1.0, 3.0, 3.0, 1.0, 1.0])  # erased or not, by cf_gap
+    torch.testing.assert_close(parts["train/l1"], (per_sample * w).sum() / w.sum(), rtol=1e-5, atol=1e-6)
+
+
+def test_ego_max_pools_the_ego_streams_object_layers_only():
+    base, ego = load_planner_config("default", "road_max"), load_planner_config("default", "road_max", "ego_max")
+    assert ego.ego_motion.max_pool == ["vehicles", "vrus"] and base.ego_motion.max_pool == []
+    assert replace(ego, ego_motion=base.ego_motion, name=base.name) == base  # nothing else differs
+    assert load_planner_config("single", "ego_max").ego_motion.max_pool == ["vehicles", "vrus"]
+
+
 def test_counterfactual_rate_needs_data_with_a_counterfactual(data, tmp_path):
     cfg = merge_config(ImitateConfig, {"model": ["tiny"], "max_steps": 1, "eval_benchmark": "",
                                        "counterfactual_rate": 0.5})
     with pytest.raises(ConfigError, match=r"counterfactual_rate=0.5 needs every dataset collected with one "
                                           r"counterfactual kind"):
+        imitate(cfg, out=tmp_path, data=data)
+    cfg = merge_config(ImitateConfig, {"model": ["tiny"], "max_steps": 1, "eval_benchmark": "",
+                                       "loss": {"counterfactual_weight": 3.0}})
+    with pytest.raises(ConfigError, match=r"loss.counterfactual_weight=3.0 needs every dataset .* \(set "
+                                          r"loss.counterfactual_weight=1 or"):
         imitate(cfg, out=tmp_path, data=data)
     with pytest.raises(ValueError, match=r"counterfactual_rate"):
         merge_config(ImitateConfig, overrides=["counterfactual_rate=1.5"])

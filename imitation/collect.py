@@ -172,6 +172,14 @@ def counterfactual_policy(policy: str, kind: str):
     return type(base)(dataclasses.replace(base.cfg, ignore=[*base.cfg.ignore, kind]))
 
 
+def plan_gap(wps: np.ndarray, valid: np.ndarray, other: np.ndarray, other_valid: np.ndarray) -> np.ndarray:
+    """(L,) float32 [m]: the mean distance between two plans (L, T_f, 2) of the same frames, 0 where either
+    is missing (``valid`` / ``other_valid`` (L, T_f))."""
+    both = valid[:, 0] & other_valid[:, 0]  # (L,) frames with both plans
+    dist = np.linalg.norm(wps.astype(np.float64) - other.astype(np.float64), axis=-1).mean(-1)  # (L,)
+    return np.where(both, dist, 0.0).astype(np.float32)
+
+
 def _check_interval(name: str, value: list[float], lo: float, hi: float | None) -> None:
     if len(value) != 2:
         raise ValueError(f"{name}={list(value)!r} must be an interval [lo, hi] of 2 values")
@@ -441,18 +449,11 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         parts["waypoints"].append(wps)
         parts["waypoints_valid"].append(valid)
         parts["curvature"].append(curv)
-        other, other_valid = plan_labels(contrast_plans[a], n)  # all invalid without a contrast policy
-        both = valid[:, 0] & other_valid[:, 0]  # (L,) frames with both plans
-        dist = np.linalg.norm(wps.astype(np.float64) - other.astype(np.float64), axis=-1).mean(-1)  # (L,) [m]
-        parts["contrast_gap"].append(np.where(both, dist, 0.0).astype(np.float32))
-        parts["contrast_waypoints"].append(other)
-        parts["contrast_valid"].append(other_valid)
-        cf, cf_valid = plan_labels(cf_plans[a], n)  # all invalid without a counterfactual
-        both = valid[:, 0] & cf_valid[:, 0]
-        dist = np.linalg.norm(wps.astype(np.float64) - cf.astype(np.float64), axis=-1).mean(-1)  # (L,) [m]
-        parts["cf_gap"].append(np.where(both, dist, 0.0).astype(np.float32))
-        parts["cf_waypoints"].append(cf)
-        parts["cf_valid"].append(cf_valid)
+        for prefix, second in (("contrast", contrast_plans[a]), ("cf", cf_plans[a])):
+            other, other_valid = plan_labels(second, n)  # all invalid without a contrast / counterfactual policy
+            parts[f"{prefix}_gap"].append(plan_gap(wps, valid, other, other_valid))
+            parts[f"{prefix}_waypoints"].append(other)
+            parts[f"{prefix}_valid"].append(other_valid)
         sc = env.vehicles[a].score
         for key, value in (("status", STATUS[sc.status]), ("ds", sc.ds), ("rc", sc.rc),
                            ("is", sc.infraction_score), ("offset", offset), ("length", n)):

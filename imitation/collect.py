@@ -400,28 +400,24 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         learner.reset(env)
     mixer = DriverMix(cfg.driver_mix, cfg.perturb.segment, spec.perturb_seed + 1) if learner is not None else None
     plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
-    contrast = POLICIES[cfg.contrast]() if cfg.contrast else None
-    if contrast is not None:
-        contrast.reset(env)
-    contrast_plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
-    counterfactual = counterfactual_policy(cfg.policy, cfg.counterfactual) if cfg.counterfactual else None
-    if counterfactual is not None:
-        counterfactual.reset(env)
-    cf_plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
+    # second plans from every recorded state, by field prefix: they never drive (contrast: another policy;
+    # cf: the labelling expert without one kind of road user)
+    seconds = {"contrast": POLICIES[cfg.contrast]() if cfg.contrast else None,
+               "cf": counterfactual_policy(cfg.policy, cfg.counterfactual) if cfg.counterfactual else None}
+    seconds = {k: p for k, p in seconds.items() if p is not None}
+    for p in seconds.values():
+        p.reset(env)
+    second_plans = {k: {a: {} for a in env.vehicle_agents} for k in ("contrast", "cf")}  # all invalid without one
     record(obs)
     while env.agents:
         actions = policy.act(env, obs)
         for a, wp in actions.items():
             if a in env.vehicles:
                 plans[a][env.step_count] = np.asarray(wp, np.float32).copy()  # the label of the frame just recorded
-        if contrast is not None:  # the same state, before anything moves; it never drives
-            for a, wp in contrast.act(env, obs).items():
+        for k, p in seconds.items():  # the same state, before anything moves
+            for a, wp in p.act(env, obs).items():
                 if a in env.vehicles:
-                    contrast_plans[a][env.step_count] = np.asarray(wp, np.float32).copy()
-        if counterfactual is not None:  # the same state without one kind of road user; it never drives
-            for a, wp in counterfactual.act(env, obs).items():
-                if a in env.vehicles:
-                    cf_plans[a][env.step_count] = np.asarray(wp, np.float32).copy()
+                    second_plans[k][a][env.step_count] = np.asarray(wp, np.float32).copy()
         driven = perturber(env.step_count, {a: w for a, w in actions.items() if a in env.vehicles})
         if mixer is not None:  # the learner plans only for the vehicles it drives this step
             learning = mixer.learner_agents(env.step_count, driven)
@@ -449,8 +445,8 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         parts["waypoints"].append(wps)
         parts["waypoints_valid"].append(valid)
         parts["curvature"].append(curv)
-        for prefix, second in (("contrast", contrast_plans[a]), ("cf", cf_plans[a])):
-            other, other_valid = plan_labels(second, n)  # all invalid without a contrast / counterfactual policy
+        for prefix, second in second_plans.items():
+            other, other_valid = plan_labels(second[a], n)  # all invalid without that second policy
             parts[f"{prefix}_gap"].append(plan_gap(wps, valid, other, other_valid))
             parts[f"{prefix}_waypoints"].append(other)
             parts[f"{prefix}_valid"].append(other_valid)

@@ -102,12 +102,11 @@ MAX_VEHICLES = 4  # route_id = episode * MAX_VEHICLES + vehicle (EnvConfig allow
 CURVATURE_FEATURES = ("kappa_near", "kappa_far", "yaw_change", "length")
 MIN_ARC = 1.0  # [m] floor of the arc length in kappa: a standing vehicle has curvature ~0, not noise / 0
 FLOAT_KEYS = ("rsu_pose", "rsu_valid", "rsu_age", "target", "command", "speed")
-LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", "contrast_gap", "contrast_waypoints", "contrast_valid",
-              "cf_gap", "cf_waypoints", "cf_valid")
 # frame keys added after FORMAT_VERSION 1, with their dtype and per-frame shape: zeros where a dataset lacks them
 OPTIONAL_KEYS = {"contrast_gap": (torch.float32, ()), "contrast_waypoints": (torch.float32, (S.T_FUTURE, 2)),
                  "contrast_valid": (torch.bool, (S.T_FUTURE,)), "cf_gap": (torch.float32, ()),
                  "cf_waypoints": (torch.float32, (S.T_FUTURE, 2)), "cf_valid": (torch.bool, (S.T_FUTURE,))}
+LABEL_KEYS = ("waypoints", "waypoints_valid", "curvature", *OPTIONAL_KEYS)
 
 
 def episode_dir(root: Path, index: int) -> Path:

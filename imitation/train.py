@@ -467,20 +467,25 @@ class Objective(nn.Module):
         whose ``speed`` input reads 0 (the loss weights still use the true speed). ``shadow_pick`` (B,) float:
         finite for the samples that get an ego shadow (:func:`~d2p_rl.imitation.augment.shadow_regions`, which
         road user it picks), NaN for the others; only samples whose RSU message is still valid are touched.
-        ``counterfactual`` (B,) bool: samples drawn for the counterfactual erasure; those whose rasters draw a
-        road user of ``counterfactual_kind`` and that have a counterfactual plan lose every one of that kind from
+        ``counterfactual`` (B,) bool: samples drawn for the counterfactual erasure; those whose input shows a
+        road user of ``counterfactual_kind`` (in the ego raster, or in the RSU raster of a message still valid after
+        ``rsu_drop``) and that have a counterfactual plan lose every one of that kind from
         both streams (:func:`~d2p_rl.imitation.augment.erase_kind`) and train on ``cf_waypoints``."""
         cfg = self.cfg
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
+        if rsu_drop is not None:
+            obs["rsu_valid"] = zero_where(obs["rsu_valid"], rsu_drop)
         erased = None
         if counterfactual is not None and self.counterfactual_kind:
             kind = self.counterfactual_kind
-            shown = shows_kind(obs["bev"], S.EGO_CHANNELS, kind) | shows_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind)
+            # the planner sees the RSU raster only where its message is valid (after rsu_drop): a road user drawn
+            # in an invalid message is not in the input, and erasing it would change the label of an unchanged input
+            rsu_ok, _ = rsu_link(obs)  # (B,)
+            shown = shows_kind(obs["bev"], S.EGO_CHANNELS, kind) | (
+                shows_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind) & rsu_ok)  # (B,)
             erased = counterfactual.to(shown.device) & batch["cf_valid"][:, 0] & shown  # (B,)
             obs["bev"] = erase_kind(obs["bev"], S.EGO_CHANNELS, kind, erased)  # (B, T, C, H, W)
             obs["rsu_bev"] = erase_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind, erased)  # (B, T, C', H', W')
-        if rsu_drop is not None:
-            obs["rsu_valid"] = zero_where(obs["rsu_valid"], rsu_drop)
         if ego_blackout is not None:
             valid, pose = rsu_link(obs)  # (B,), (B, 3) zeroed where invalid
             hit = ego_blackout.to(valid.device) & valid  # (B,)

@@ -143,6 +143,30 @@ def test_the_objective_trains_the_erased_samples_on_the_counterfactual_plan(data
     torch.testing.assert_close(parts["augment/counterfactual"], torch.tensor(2 / 6))
 
 
+def test_a_road_user_only_in_an_rsu_message_the_planner_does_not_get_is_not_erased(data):
+    """A VRU drawn only in the RSU raster of a message that is invalid, or dropped by ``rsu_drop``, is not in the
+    planner's input: erasing it would train a new label on an unchanged input, so the sample keeps its label."""
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(4)])
+    for key, channels in (("bev", S.EGO_CHANNELS), ("rsu_bev", S.RSU_CHANNELS)):
+        batch[key][:, :, channels.index("vrus")] = 0
+    batch["rsu_bev"][:, :, S.RSU_CHANNELS.index("vrus"), 30, 30] = 255  # a pedestrian only the RSU draws
+    batch["rsu_valid"] = torch.tensor([[1.0], [0.0], [1.0], [1.0]])  # 1: the message did not arrive
+    rsu_drop = torch.tensor([False, False, True, False])  # 2: dropped by the augmentation
+    batch["cf_waypoints"] = batch["waypoints"] + torch.tensor([2.0, 0.0])
+    batch["cf_valid"] = torch.ones(4, S.T_FUTURE, dtype=torch.bool)
+    planner = build_planner(load_planner_config("tiny")).eval()
+    obj = Objective(planner, ImitateConfig().loss, torch.zeros(6, 4), torch.ones(4), {"ego": 3, "road": 3},
+                    counterfactual_kind="vrus")
+    with torch.no_grad():
+        _, parts, out = obj(batch, 0.0, rsu_drop=rsu_drop, counterfactual=torch.ones(4, dtype=torch.bool))
+    erased = torch.tensor([True, False, False, True])  # only where the planner gets the RSU message
+    target = torch.where(erased[:, None, None], batch["cf_waypoints"], batch["waypoints"])
+    per_sample = (out.waypoints - target).abs().sum(-1).mean(-1) / 2  # (B,)
+    torch.testing.assert_close(parts["train/l1"], per_sample.mean(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(parts["augment/counterfactual"], torch.tensor(2 / 4))
+
+
 def test_counterfactual_weight_weights_both_halves_of_the_states_that_kind_changes(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(6)])

@@ -217,6 +217,12 @@ class ImitateConfig:
     model_overrides: list[str] = field(default_factory=list)  # key=value on the PlannerConfig
     data: str = "default"  # configs/collect config used to collect the dataset when --data is not given
     data_overrides: list[str] = field(default_factory=list)
+    # more dataset folders trained together with the main one (--data or the collected one), e.g. a finished
+    # run's DAgger rounds (RUN/dagger_1, ...) when fine-tuning its planner on the data it was trained on
+    extra_data: list[str] = field(default_factory=list)
+    # a planner checkpoint (best.pt / last.pt) whose weights and maneuver clusters the training starts from
+    # (fresh optimiser and schedule): fine-tune a trained planner with other data or losses. "" = from scratch
+    init: str = ""
     epochs: int = 8
     max_steps: int = 0  # stop after this many optimiser steps in total (0 = run all epochs)
     batch_size: int = 64  # global batch (split across DDP ranks)
@@ -710,15 +716,21 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
         if not (out / "last.pt").is_file() and not (out / "round_0").is_dir():
             raise CheckpointError(f"--resume {out}: no last.pt there")
     out = Path(out) if out is not None else _default_out()
+    for i, extra in enumerate(cfg.extra_data):
+        if not (Path(extra) / "manifest.json").is_file():
+            raise ConfigError(f"extra_data[{i}]={extra!r} is not a dataset folder (no manifest.json there)")
+    init: Path | None = Path(cfg.init) if cfg.init else None
+    if init is not None and not init.is_file():
+        raise ConfigError(f"init={cfg.init!r}: no such checkpoint file (a planner's best.pt or last.pt)")
     main = init_distributed(_device(cfg.device)).main  # joined before collecting: the ranks wait for rank 0
-    roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main)]
+    roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main),
+             *(Path(x) for x in cfg.extra_data)]
     rounds = cfg.dagger.rounds
     if rounds == 0:
-        return _fit(cfg, out, roots, resume is not None)
+        return _fit(cfg, out, roots, resume is not None, init=init)
     if main:
         out.mkdir(parents=True, exist_ok=True)  # --data given: nothing has created RUN yet
         (out / "config.yaml").write_text(to_yaml(cfg))
-    init: Path | None = None
     summary: dict = {}
     for r in range(rounds + 1):
         rdir = out if r == rounds else out / f"round_{r}"
@@ -803,11 +815,14 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                               "(set loss.label_without_rsu=expert or collect again with contrast)")
     critical_threshold = cfg.loss.contrast_threshold if contrast else None  # val/ade/rsu_critical when not None
     kinds = {str(d.root): d.manifest.get("config", {}).get("counterfactual", "") for d in parts}
-    counterfactual_kind = next(iter(kinds.values()))
+    # datasets without a counterfactual read cf_valid = 0 and cf_gap = 0 (never erased, never weighted), so they
+    # may join one with; two different kinds may not (cf_waypoints would mean two things)
+    present = sorted(set(kinds.values()) - {""})
+    counterfactual_kind = present[0] if present else ""
     for name, value, neutral in (("counterfactual_rate", cfg.counterfactual_rate, 0.0),
                                  ("loss.counterfactual_weight", cfg.loss.counterfactual_weight, 1.0)):
-        if value != neutral and (not counterfactual_kind or len(set(kinds.values())) > 1):
-            raise ConfigError(f"{name}={value} needs every dataset collected with one counterfactual kind "
+        if value != neutral and len(present) != 1:
+            raise ConfigError(f"{name}={value} needs data collected with one counterfactual kind "
                               f"(collect counterfactual=vrus or vehicles); found "
                               f"{', '.join(f'{r}: {k or None}' for r, k in kinds.items())} (set {name}={neutral:g} "
                               "or collect again with counterfactual)")
@@ -829,7 +844,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         load_state_strict(planner, ckpt["model"], what=str(out / "last.pt"))
         centres, scale = ckpt["kmeans_centres"], ckpt["kmeans_scale"]
         start_step, start_epoch, stage, best_ade = ckpt["step"], ckpt["epoch"], ckpt["stage"], ckpt["best_ade"]
-    elif init is not None:  # a DAgger round: the previous round's weights and maneuver clusters
+    elif init is not None:  # `init`, or a DAgger round: the previous round's weights and maneuver clusters
         start = load_checkpoint(init)
         load_state_strict(planner, start["model"], what=str(init))
         centres, scale = start["kmeans_centres"], start["kmeans_scale"]

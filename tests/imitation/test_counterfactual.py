@@ -199,26 +199,31 @@ def test_ego_max_pools_the_ego_streams_object_layers_only():
 def test_counterfactual_rate_needs_data_with_a_counterfactual(data, tmp_path):
     cfg = merge_config(ImitateConfig, {"model": ["tiny"], "max_steps": 1, "eval_benchmark": "",
                                        "counterfactual_rate": 0.5})
-    with pytest.raises(ConfigError, match=r"counterfactual_rate=0.5 needs every dataset collected with one "
+    with pytest.raises(ConfigError, match=r"counterfactual_rate=0.5 needs data collected with one "
                                           r"counterfactual kind"):
         imitate(cfg, out=tmp_path, data=data)
     cfg = merge_config(ImitateConfig, {"model": ["tiny"], "max_steps": 1, "eval_benchmark": "",
                                        "loss": {"counterfactual_weight": 3.0}})
-    with pytest.raises(ConfigError, match=r"loss.counterfactual_weight=3.0 needs every dataset .* \(set "
+    with pytest.raises(ConfigError, match=r"loss.counterfactual_weight=3.0 needs data .* \(set "
                                           r"loss.counterfactual_weight=1 or"):
         imitate(cfg, out=tmp_path, data=data)
     with pytest.raises(ValueError, match=r"counterfactual_rate"):
         merge_config(ImitateConfig, overrides=["counterfactual_rate=1.5"])
 
 
-def test_a_tiny_run_with_counterfactual_erasure_trains_and_logs_it(tmp_path):
+def test_a_tiny_run_with_counterfactual_erasure_trains_and_logs_it(data, tmp_path):
     cfg = load_config(CollectConfig, "collect", "smoke")
-    collect(replace(cfg, counterfactual="vrus", scenarios=["vru_emerging"], env=replace(cfg.env, duration=6.0)),
-            out=tmp_path / "data")
+    small = replace(cfg, scenarios=["vru_emerging"], env=replace(cfg.env, duration=6.0))
+    collect(replace(small, counterfactual="vrus"), out=tmp_path / "data")
+    # a dataset without a counterfactual (``data``, e.g. an older DAgger round) may train beside it
     icfg = merge_config(ImitateConfig, {"model": ["tiny"], "max_steps": 3, "batch_size": 16, "val_fraction": 0.3,
-                                        "log_every": 1, "eval_benchmark": "", "counterfactual_rate": 1.0})
+                                        "log_every": 1, "eval_benchmark": "", "counterfactual_rate": 1.0,
+                                        "extra_data": [str(data)]})
     imitate(icfg, out=tmp_path / "run", data=tmp_path / "data")
     with open(tmp_path / "run" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     shares = [float(r["augment/counterfactual"]) for r in rows if r.get("augment/counterfactual")]
     assert len(shares) == 3 and max(shares) > 0  # every step logs it; some samples were erased
+    collect(replace(small, counterfactual="vehicles", episodes=1), out=tmp_path / "other")
+    with pytest.raises(ConfigError, match=r"needs data collected with one counterfactual kind.*vehicles"):
+        imitate(replace(icfg, extra_data=[str(tmp_path / "other")]), out=tmp_path / "mixed", data=tmp_path / "data")

@@ -385,6 +385,39 @@ def test_batch_loader_workers_yield_the_same_batches(data):
             assert torch.equal(x[k], y[k]), k
 
 
+def test_init_starts_from_the_checkpoints_weights_and_maneuver_clusters(data, tmp_path):
+    imitate(_cfg(max_steps=2), out=tmp_path / "a", data=data)
+    start = load_checkpoint(tmp_path / "a" / "last.pt")
+    # lr 0: the fine-tune's only step leaves the weights where init put them (AdamW's decay is lr-scaled too)
+    imitate(_cfg(max_steps=1, init=str(tmp_path / "a" / "last.pt"), optim={"lr": 0.0, "warmup_steps": 0}),
+            out=tmp_path / "b", data=data)
+    tuned = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert tuned["step"] == 1
+    for key, value in start["model"].items():
+        torch.testing.assert_close(tuned["model"][key], value, rtol=0, atol=0, msg=key)
+    torch.testing.assert_close(tuned["kmeans_centres"], start["kmeans_centres"], rtol=0, atol=0)
+    fresh = load_checkpoint(imitate(_cfg(max_steps=1, optim={"lr": 0.0, "warmup_steps": 0}), out=tmp_path / "c",
+                                    data=data)["out"] + "/last.pt")
+    assert any(not torch.equal(fresh["model"][k], v) for k, v in start["model"].items())  # init did something
+
+
+def test_init_refuses_a_missing_file_and_a_checkpoint_of_another_model(data, tmp_path):
+    with pytest.raises(ConfigError, match="init="):
+        imitate(_cfg(max_steps=1, init=str(tmp_path / "nothing.pt")), out=tmp_path / "x", data=data)
+    imitate(_cfg(max_steps=1), out=tmp_path / "a", data=data)
+    with pytest.raises(CheckpointError, match="shape mismatch"):
+        imitate(_cfg(max_steps=1, init=str(tmp_path / "a" / "last.pt"), model_overrides=["d_model=32"]),
+                out=tmp_path / "b", data=data)
+
+
+def test_extra_data_trains_on_every_dataset_given(data, tmp_path):
+    one = imitate(_cfg(max_steps=1), out=tmp_path / "one", data=data)
+    two = imitate(_cfg(max_steps=1, extra_data=[str(data)]), out=tmp_path / "two", data=data)
+    assert two["train_samples"] == 2 * one["train_samples"]  # each dataset split by its own routes, same seed
+    with pytest.raises(ConfigError, match=r"extra_data\[0\]"):
+        imitate(_cfg(max_steps=1, extra_data=[str(tmp_path)]), out=tmp_path / "bad", data=data)
+
+
 def test_checkpoint_of_another_model_config_names_mismatched_keys(data, tmp_path):
     imitate(_cfg(max_steps=1), out=tmp_path, data=data)
     other = build_planner(load_planner_config("tiny", overrides=["d_model=32"]))

@@ -108,6 +108,19 @@ def keyframes(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor,
     return valid.all(-1) & change
 
 
+def starts(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor, still_speed: float,
+           dt: float) -> torch.Tensor:
+    """(B,) bool: the keyframes (:func:`keyframes`) that start from standstill: ``speed`` (B, 1) below
+    ``still_speed`` [m/s] and the plan's end speed at or above it, every waypoint valid.
+
+    A planner that stands reads "stand" from its speed input and its unchanging raster history; the expert
+    goes on only a tenth of the standing samples (README, session 31), so under L1 (the conditional median) the
+    restart is outvoted wherever the planner cannot tell it from a wait, and it stays put: the inertia problem
+    of behaviour cloning (Codevilla et al., 2019)."""
+    end_speed = (waypoints[:, -1] - waypoints[:, -2]).norm(dim=-1) / dt  # (B,)
+    return valid.all(-1) & (speed[:, 0] < still_speed) & (end_speed >= still_speed)
+
+
 def occupancy_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Auxiliary road-occupancy loss: class-balanced binary cross-entropy (Xie & Tu, HED, 2015) of ``logits``
     (B, n, h, w) against ``target`` (same shape, 0 / 1) over the cells of the samples with ``valid`` (B,) set

@@ -73,6 +73,7 @@ from d2p_rl.imitation.losses import (
     router_stats,
     router_supervision,
     rsu_critical,
+    starts,
     waypoint_l1,
 )
 from d2p_rl.model import build_planner
@@ -116,6 +117,9 @@ class LossConfig:
     # (speed now vs the plan's end speed on either side of keyframe_speed; losses.keyframes). 1 = off.
     keyframe_weight: float = 1.0
     keyframe_speed: float = 0.5  # [m/s] below this a vehicle counts as standing still
+    # L1 weight of the starts (losses.starts: standing now, the expert's plan ends moving), on top of
+    # keyframe_weight: the restarts a copycat planner misses and then stands "blocked" (README, session 31). 1 = off
+    start_weight: float = 1.0
     # [m/s] > 0: a plan whose end speed differs from the speed now by at least this much is a keyframe too
     # (braking for a conflict or speeding up after it while moving); 0 = starts and stops only
     keyframe_speed_change: float = 0.0
@@ -157,6 +161,7 @@ class LossConfig:
         check_range("loss.counterfactual_weight", self.counterfactual_weight, 0.0)
         check_range("loss.keyframe_weight", self.keyframe_weight, 0.0)
         check_range("loss.keyframe_speed", self.keyframe_speed, 0.0)
+        check_range("loss.start_weight", self.start_weight, 0.0)
         check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
         check_range("loss.mode_weight", self.mode_weight, 0.0)
         check_range("loss.road_aux_weight", self.road_aux_weight, 0.0)
@@ -164,7 +169,7 @@ class LossConfig:
         check_choice("loss.label_without_rsu", self.label_without_rsu, ["expert", "contrast"])
         if self.weight_combine == "max":  # a weight < 1 would be lifted back to 1 by any unmarked term
             weights = {"loss.contrast_weight": self.contrast_weight, "loss.keyframe_weight": self.keyframe_weight,
-                       "loss.counterfactual_weight": self.counterfactual_weight,
+                       "loss.counterfactual_weight": self.counterfactual_weight, "loss.start_weight": self.start_weight,
                        **{f"loss.scenario_weights.{k}": w for k, w in self.scenario_weights.items()}}
             low = {k: w for k, w in weights.items() if w < 1.0}
             if low:
@@ -531,6 +536,9 @@ class Objective(nn.Module):
             key = keyframes(batch["speed"], target, target_valid, cfg.keyframe_speed, S.POLICY_DT,
                             cfg.keyframe_speed_change)  # (B,) of the plan trained on
             factors.append(torch.where(key, cfg.keyframe_weight, 1.0))
+        if cfg.start_weight != 1.0:
+            start = starts(batch["speed"], target, target_valid, cfg.keyframe_speed, S.POLICY_DT)  # (B,)
+            factors.append(torch.where(start, cfg.start_weight, 1.0))
         sample_w = combine_weights(factors, cfg.weight_combine)
         zero = out.waypoints.new_zeros(())
         mode_ce = None

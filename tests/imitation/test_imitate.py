@@ -14,7 +14,7 @@ from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.imitation.dataset import ExpertDataset, collate
-from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters, keyframes
+from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters, keyframes, starts
 from d2p_rl.imitation.policy import planner_from_checkpoint
 from d2p_rl.imitation.train import (
     ImitateConfig,
@@ -343,6 +343,29 @@ def test_keyframe_weight_weights_the_starts_and_stops(data):
     _assert_weighted_l1(planner, loss, batch, torch.tensor([3.0, 3.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="loss.keyframe_speed_change"):
         merge_config(ImitateConfig, overrides=["loss.keyframe_speed_change=-1"])
+
+
+def test_start_weight_weights_the_starts_from_standstill_only_on_top_of_the_keyframe_weight(data):
+    ds = ExpertDataset(data, min_future=10)
+    batch = collate([ds[i] for i in range(5)])
+    batch["speed"] = torch.tensor([[0.0], [5.0], [0.0], [0.0], [0.2]])
+    # a start, a stop, standing on, a start with a missing waypoint, a slow creep that speeds up (a start too)
+    batch["waypoints"] = torch.stack([_motion(0.5, 3.0), _motion(4.0, 0.0), _motion(0.0, 0.0), _motion(0.5, 3.0),
+                                      _motion(0.2, 2.0)])
+    start = starts(batch["speed"], batch["waypoints"], batch["waypoints_valid"], 0.5, S.POLICY_DT)
+    assert start.tolist() == [True, False, False, True, True]
+    valid = batch["waypoints_valid"].clone()
+    valid[3, -1] = False
+    assert starts(batch["speed"], batch["waypoints"], valid, 0.5, S.POLICY_DT).tolist() == [True, False, False,
+                                                                                           False, True]
+    key = keyframes(batch["speed"], batch["waypoints"], batch["waypoints_valid"], 0.5, S.POLICY_DT)
+    assert bool((start <= key).all())  # every start is a keyframe
+    planner = build_planner(load_planner_config("tiny")).eval()
+    loss = replace(ImitateConfig().loss, start_weight=4.0)
+    _assert_weighted_l1(planner, loss, batch, torch.tensor([4.0, 1.0, 1.0, 4.0, 4.0]))
+    _assert_weighted_l1(planner, replace(loss, keyframe_weight=3.0), batch, torch.tensor([12.0, 3.0, 1.0, 12.0, 12.0]))
+    with pytest.raises(ValueError, match="loss.start_weight"):
+        merge_config(ImitateConfig, overrides=["loss.start_weight=-1"])
 
 
 def test_validation_reports_the_ade_of_the_start_and_stop_keyframes(data):

@@ -86,6 +86,12 @@ def rsu_critical(contrast_gap: torch.Tensor, rsu_valid: torch.Tensor, threshold:
     return (contrast_gap >= threshold) & (rsu_valid[:, 0] > 0)
 
 
+def plan_end_speed(waypoints: torch.Tensor, dt: float) -> torch.Tensor:
+    """(B,) [m/s] the speed at the end of plans ``waypoints`` (B, T, 2) whose points are ``dt`` [s] apart: the
+    last step's length / dt."""
+    return (waypoints[:, -1] - waypoints[:, -2]).norm(dim=-1) / dt
+
+
 def keyframes(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor, still_speed: float,
               dt: float, speed_change: float = 0.0) -> torch.Tensor:
     """(B,) bool: the samples where the expert's plan changes the vehicle's motion state, i.e. it starts from
@@ -99,7 +105,7 @@ def keyframes(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor,
     observation histories, Wen et al. 2020; keyframe weighting, Wen et al. 2021) gets wrong: standing still
     is the best guess for a stopped car, keeping its speed for a moving one, until the expert decides otherwise.
     """
-    end_speed = (waypoints[:, -1] - waypoints[:, -2]).norm(dim=-1) / dt  # (B,)
+    end_speed = plan_end_speed(waypoints, dt)  # (B,)
     moving_now = speed[:, 0] >= still_speed  # (B,)
     moving_end = end_speed >= still_speed  # (B,)
     change = moving_now != moving_end  # (B,)
@@ -117,8 +123,7 @@ def starts(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor, st
     goes on only a tenth of the standing samples (README, session 31), so under L1 (the conditional median) the
     restart is outvoted wherever the planner cannot tell it from a wait, and it stays put: the inertia problem
     of behaviour cloning (Codevilla et al., 2019)."""
-    end_speed = (waypoints[:, -1] - waypoints[:, -2]).norm(dim=-1) / dt  # (B,)
-    return valid.all(-1) & (speed[:, 0] < still_speed) & (end_speed >= still_speed)
+    return valid.all(-1) & (speed[:, 0] < still_speed) & (plan_end_speed(waypoints, dt) >= still_speed)
 
 
 def occupancy_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

@@ -402,12 +402,12 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
     plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     # second plans from every recorded state, by field prefix: they never drive (contrast: another policy;
     # cf: the labelling expert without one kind of road user)
-    seconds = {"contrast": POLICIES[cfg.contrast]() if cfg.contrast else None,
-               "cf": counterfactual_policy(cfg.policy, cfg.counterfactual) if cfg.counterfactual else None}
-    seconds = {k: p for k, p in seconds.items() if p is not None}
+    configured = {"contrast": POLICIES[cfg.contrast]() if cfg.contrast else None,
+                  "cf": counterfactual_policy(cfg.policy, cfg.counterfactual) if cfg.counterfactual else None}
+    second_plans = {k: {a: {} for a in env.vehicle_agents} for k in configured}  # all invalid without one
+    seconds = {k: p for k, p in configured.items() if p is not None}
     for p in seconds.values():
         p.reset(env)
-    second_plans = {k: {a: {} for a in env.vehicle_agents} for k in ("contrast", "cf")}  # all invalid without one
     record(obs)
     while env.agents:
         actions = policy.act(env, obs)

@@ -57,7 +57,7 @@ from d2p_rl.imitation.augment import (
     shows_kind,
     zero_where,
 )
-from d2p_rl.imitation.dataset import ConcatExpertDataset, ExpertDataset, split_by_route
+from d2p_rl.imitation.dataset import MANIFEST, ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.ema import WeightAverage
 from d2p_rl.imitation.ensemble import EnsembleConfig
 from d2p_rl.imitation.losses import (
@@ -486,26 +486,26 @@ class Objective(nn.Module):
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         if rsu_drop is not None:
             obs["rsu_valid"] = zero_where(obs["rsu_valid"], rsu_drop)
+        # the RSU message the planner gets, once: (B,) valid after rsu_drop, (B, 3) pose zeroed where not; the
+        # augmentations below hide or erase pixels only, so they leave it as it is
+        rsu_ok, rsu_pose = rsu_link(obs)
         erased = None
         if counterfactual is not None and self.counterfactual_kind:
             kind = self.counterfactual_kind
             # the planner sees the RSU raster only where its message is valid (after rsu_drop): a road user drawn
             # in an invalid message is not in the input, and erasing it would change the label of an unchanged input
-            rsu_ok, _ = rsu_link(obs)  # (B,)
             shown = shows_kind(obs["bev"], S.EGO_CHANNELS, kind) | (
                 shows_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind) & rsu_ok)  # (B,)
             erased = counterfactual.to(shown.device) & batch["cf_valid"][:, 0] & shown  # (B,)
             obs["bev"] = erase_kind(obs["bev"], S.EGO_CHANNELS, kind, erased)  # (B, T, C, H, W)
             obs["rsu_bev"] = erase_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind, erased)  # (B, T, C', H', W')
         if ego_blackout is not None:
-            valid, pose = rsu_link(obs)  # (B,), (B, 3) zeroed where invalid
-            hit = ego_blackout.to(valid.device) & valid  # (B,)
-            obs["bev"] = black_out(obs["bev"], footprint(pose) & hit[:, None, None])
+            hit = ego_blackout.to(rsu_ok.device) & rsu_ok  # (B,)
+            obs["bev"] = black_out(obs["bev"], footprint(rsu_pose) & hit[:, None, None])
         shadowed = None
         if shadow_pick is not None:
-            valid, pose = rsu_link(obs)  # (B,), (B, 3)
-            pick = shadow_pick.to(valid.device).masked_fill(~valid, float("nan"))  # (B,)
-            region = shadow_regions(obs["bev"], footprint(pose), pick, self.shadow)  # (B, H, W)
+            pick = shadow_pick.to(rsu_ok.device).masked_fill(~rsu_ok, float("nan"))  # (B,)
+            region = shadow_regions(obs["bev"], footprint(rsu_pose), pick, self.shadow)  # (B, H, W)
             obs["bev"] = black_out(obs["bev"], region)
             shadowed = region.flatten(1).any(1).float().mean()
         if speed_drop is not None:
@@ -725,8 +725,8 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
             raise CheckpointError(f"--resume {out}: no last.pt there")
     out = Path(out) if out is not None else _default_out()
     for i, extra in enumerate(cfg.extra_data):
-        if not (Path(extra) / "manifest.json").is_file():
-            raise ConfigError(f"extra_data[{i}]={extra!r} is not a dataset folder (no manifest.json there)")
+        if not (Path(extra) / MANIFEST).is_file():
+            raise ConfigError(f"extra_data[{i}]={extra!r} is not a dataset folder (no {MANIFEST} there)")
     init: Path | None = Path(cfg.init) if cfg.init else None
     if init is not None and not init.is_file():
         raise ConfigError(f"init={cfg.init!r}: no such checkpoint file (a planner's best.pt or last.pt)")

@@ -84,6 +84,11 @@ class PerturbConfig:
     speed_scale: list[float] = field(default_factory=lambda: [0.6, 1.35])  # [lo, hi] progress factor, uniform
     lateral: float = 0.8  # [m] sideways shift of the executed plan, uniform in [-lateral, lateral]
     ramp: int = 5  # waypoints over which the shift grows from 0 to its full value
+    # probability that a perturbed segment brakes to a standstill instead (the vehicle executes a plan that
+    # stays at its origin; no shift): the dataset then holds the expert's restarts from standstill where the
+    # way is clear, which clean driving almost never shows (it stands only where something blocks it), the
+    # inertia problem of behaviour cloning (Codevilla et al., 2019; README, sessions 31-32)
+    stop_prob: float = 0.0
 
     def __post_init__(self) -> None:
         check_range("perturb.prob", self.prob, 0.0, 1.0)
@@ -91,6 +96,7 @@ class PerturbConfig:
         _check_interval("perturb.speed_scale", self.speed_scale, 0.0, None)
         check_range("perturb.lateral", self.lateral, 0.0, 3.0)
         check_range("perturb.ramp", self.ramp, 1, S.T_FUTURE)
+        check_range("perturb.stop_prob", self.stop_prob, 0.0, 1.0)
 
 
 @dataclass
@@ -306,6 +312,8 @@ class Perturber:
         active = bool(rng.random() < self.cfg.prob)
         scale = float(rng.uniform(*self.cfg.speed_scale))
         lateral = float(rng.uniform(-self.cfg.lateral, self.cfg.lateral))
+        if self.cfg.stop_prob > 0 and rng.random() < self.cfg.stop_prob:  # drawn only when on: without stops
+            scale, lateral = 0.0, 0.0  # the stream, and so the data, of a config is as it was before
         return active, scale, lateral
 
     def __call__(self, step: int, plans: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

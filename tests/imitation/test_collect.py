@@ -337,6 +337,23 @@ def test_perturber_redraws_per_segment_and_is_seeded():
     assert off(0, plan)["vehicle_0"] is plan["vehicle_0"]
 
 
+def test_stop_perturbation_stands_still_and_leaves_other_draws_as_they_were():
+    plan = {"vehicle_0": np.stack([np.arange(1, 11) * 1.0, np.zeros(10)], axis=1).astype(np.float32)}
+    stops = Perturber(PerturbConfig(prob=1.0, segment=0.2, lateral=0.5, stop_prob=0.5), seed=5)
+    executed = [stops(t, plan)["vehicle_0"] for t in range(200)]
+    standing = [bool(np.all(wp == 0.0)) for wp in executed]
+    assert 60 < sum(standing) < 140  # about half the segments stand still: the plan stays at its origin
+    assert all(np.abs(wp).max() > 0.5 for wp, s in zip(executed, standing) if not s)  # the others still move
+    # stop_prob=0 draws nothing more: the perturbations, and so a dataset, are those drawn before it existed
+    cfg = PerturbConfig(prob=0.7, segment=0.2, speed_scale=[1.0, 1.0], lateral=1.0, ramp=1, stop_prob=0.0)
+    off, rng = Perturber(cfg, seed=5), np.random.default_rng(5)
+    for t in range(50):  # one segment per step: (active, scale, lateral) in that order, nothing else
+        active, _, lateral = rng.random() < 0.7, rng.uniform(1.0, 1.0), rng.uniform(-1.0, 1.0)
+        assert float(off(t, plan)["vehicle_0"][0, 1]) == pytest.approx(lateral if active else 0.0, abs=1e-6)
+    with pytest.raises(ValueError, match="perturb.stop_prob"):
+        PerturbConfig(stop_prob=1.5)
+
+
 def test_perturbation_needs_plan_labels():
     with pytest.raises(ConfigError, match="labels=plan"):
         small_config(labels="future", perturb={"prob": 0.5})

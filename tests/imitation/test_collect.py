@@ -311,6 +311,21 @@ def test_plan_labels_are_the_clean_expert_plan_while_perturbations_drive(tmp_pat
     assert any(not np.allclose(other[-1][a][1], steps[-1][a][1]) for a in other[-1] if a in steps[-1])
 
 
+def test_stop_perturbation_brings_the_vehicles_to_a_standstill_while_the_labels_go(tmp_path):
+    cfg = small_config(labels="plan", perturb={"prob": 1.0, "segment": 4.0, "stop_prob": 1.0},
+                       env={"n_vehicles": 2, "duration": 4.0})
+    collect(cfg, out=tmp_path)
+    ds = ExpertDataset(tmp_path, min_future=0)
+    speed, vehicle, step = (ds.column(k).reshape(-1) for k in ("speed", "vehicle", "step"))
+    for v in np.unique(vehicle):  # every vehicle brakes from its initial speed to a standstill and stays there
+        mine = vehicle == v
+        assert speed[mine & (step == 0)].item() > 1.0
+        assert (speed[mine & (step >= 10)] < 0.3).all()  # stopped after 2 s
+    lengths = [float(ds[i]["waypoints"].diff(dim=0).norm(dim=-1).sum() + ds[i]["waypoints"][0].norm())
+               for i in np.nonzero(speed < 0.3)[0] if bool(ds[i]["waypoints_valid"].all())]
+    assert max(lengths) > 2.0  # the labels are the expert's own plans from standstill: it would go
+
+
 def test_retime_plan_scales_progress_along_the_path():
     wp = np.stack([np.arange(1, 11) * 1.0, np.zeros(10)], axis=1).astype(np.float32)  # 5 m/s straight ahead
     np.testing.assert_allclose(retime_plan(wp, 0.5)[:, 0], np.arange(1, 11) * 0.5, atol=1e-6)

@@ -74,8 +74,9 @@ class PerturbConfig:
     Behaviour cloning from clean demonstrations sees only the states the expert visits; in closed loop a
     planner's small errors take it elsewhere (too fast, off the lane centre) and it never learnt to come
     back. While a perturbation is active a vehicle drives the expert's plan re-timed by ``speed_scale``
-    and shifted sideways by ``lateral``; the recorded label stays the expert's clean plan from the state
-    actually reached, so the dataset holds the recoveries. Each vehicle redraws every ``segment`` seconds.
+    and shifted sideways by ``lateral`` (or, a fraction ``stop_prob`` of the time, brakes to a standstill and
+    stands); the recorded label stays the expert's clean plan from the state actually reached, so the dataset
+    holds the recoveries. Each vehicle redraws every ``segment`` seconds.
     Needs ``labels: plan`` (actual futures would record the noise as the demonstration).
     """
 

@@ -319,7 +319,7 @@ def test_stop_perturbation_brings_the_vehicles_to_a_standstill_while_the_labels_
     speed, vehicle, step = (ds.column(k).reshape(-1) for k in ("speed", "vehicle", "step"))
     for v in np.unique(vehicle):  # every vehicle brakes from its initial speed to a standstill and stays there
         mine = vehicle == v
-        assert speed[mine & (step == 0)].item() > 1.0
+        assert speed[mine & (step == 0)].item() > 1.0 and (mine & (step >= 10)).sum() >= 5
         assert (speed[mine & (step >= 10)] < 0.3).all()  # stopped after 2 s
     lengths = [float(ds[i]["waypoints"].diff(dim=0).norm(dim=-1).sum() + ds[i]["waypoints"][0].norm())
                for i in np.nonzero(speed < 0.3)[0] if bool(ds[i]["waypoints_valid"].all())]

@@ -321,9 +321,11 @@ def test_stop_perturbation_brings_the_vehicles_to_a_standstill_while_the_labels_
         mine = vehicle == v
         assert speed[mine & (step == 0)].item() > 1.0 and (mine & (step >= 10)).sum() >= 5
         assert (speed[mine & (step >= 10)] < 0.3).all()  # stopped after 2 s
-    lengths = [float(ds[i]["waypoints"].diff(dim=0).norm(dim=-1).sum() + ds[i]["waypoints"][0].norm())
-               for i in np.nonzero(speed < 0.3)[0] if bool(ds[i]["waypoints_valid"].all())]
-    assert max(lengths) > 2.0  # the labels are the expert's own plans from standstill: it would go
+    standing = np.nonzero(speed < 0.3)[0]
+    wps, valid = ds.column("waypoints", standing), ds.column("waypoints_valid", standing).all(-1)  # (N, T_f, 2), (N,)
+    path = np.concatenate([np.zeros_like(wps[:, :1]), wps], axis=1)  # (N, T_f + 1, 2) from the origin
+    lengths = np.linalg.norm(np.diff(path, axis=1), axis=-1).sum(-1)[valid]  # (N_valid,) [m]
+    assert lengths.max() > 2.0  # the labels are the expert's own plans from standstill: it would go
 
 
 def test_retime_plan_scales_progress_along_the_path():

@@ -274,6 +274,23 @@ def test_shipped_configs_load():
     assert default.episodes > smoke.episodes
 
 
+def test_occlusion_config_collects_the_occlusion_benchmark_scenarios_on_other_episodes():
+    """`configs/collect/occlusion.yaml` is extra data for the `occlusion` benchmark: exactly its scenarios, other
+    episodes than the default dataset's, and the contrast plan that `loss.contrast_weight` reads."""
+    from d2p_rl.evaluate import load_benchmark
+
+    occlusion = load_config(CollectConfig, "collect", "occlusion")
+    default = load_config(CollectConfig, "collect", "default")
+    routes = load_benchmark("occlusion").routes
+    assert sorted(occlusion.scenarios) == sorted({r.scenario for r in routes})
+    assert occlusion.seed != default.seed
+    specs = [episode_spec(occlusion, i) for i in range(occlusion.episodes)]
+    defaults = {episode_spec(default, i).env_seed for i in range(default.episodes)}
+    assert not defaults & {s.env_seed for s in specs}
+    assert not {s.env_seed for s in specs} & {r.seed for r in routes}  # no held-out benchmark episode
+    assert occlusion.contrast == "expert_ego" and occlusion.perturb.stop_prob > 0
+
+
 def test_killed_run_leaves_no_directory_that_the_loader_would_take(tmp_path):
     cfg = small_config()
     collect(cfg, out=tmp_path)

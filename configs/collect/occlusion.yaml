@@ -1,0 +1,28 @@
+# Extra expert data on the occlusion scenarios (the four of `configs/eval/occlusion.yaml`, where a challenger is
+# hidden from the vehicles and the RSU sees it), with the contrast plan (`contrast_gap`, needed by
+# `loss.contrast_weight`) and stop perturbations (restarts from standstill, session 32). Its own seed (33), so its
+# episodes are not the default dataset's; the held-out benchmark seeds (>= 10000) are never drawn as env seeds.
+# Used beside the default data as `extra_data` (README, session 33): one epoch of fine-tuning with it makes the RSU
+# worth +7.52 DS to D2P on `occlusion` over four seeds (+3.47 with the same amount of the default mix) and puts D2P
+# 6.12 DS above `single` fine-tuned the same way (SE 1.85). ~2-2.5 min, ~49.7k samples, ~2.9 GB.
+episodes: 160
+seed: 33
+scenarios: [ghost_pedestrian, vru_emerging, right_turn_vru, occluded_crossing]
+env:
+  n_vehicles: 3
+  duration: 25.0
+latency_ms: [0, 200, 400, 600]
+packet_loss: [0.0, 0.2]
+pose_noise: [0.0, 0.6]
+comm_range: 150.0
+policy: expert
+contrast: expert_ego
+workers: 2
+labels: plan
+perturb:
+  prob: 0.5
+  stop_prob: 0.3  # a third of the perturbed segments brake to a standstill instead
+  segment: 2.0  # [s]
+  speed_scale: [0.6, 1.35]
+  lateral: 0.8  # [m]
+  ramp: 5

@@ -13,6 +13,7 @@ from d2p_rl import spaces as S
 from d2p_rl.config import ConfigError, load_config, merge_config
 from d2p_rl.envs import POLICIES, V2XParallelEnv
 from d2p_rl.envs.scoring import STATUS
+from d2p_rl.evaluate import load_benchmark
 from d2p_rl.geometry import world_to_frame
 from d2p_rl.imitation import collect as collect_module
 from d2p_rl.imitation.collect import CollectConfig, PerturbConfig, Perturber, collect, episode_spec, retime_plan
@@ -277,8 +278,6 @@ def test_shipped_configs_load():
 def test_occlusion_config_collects_the_occlusion_benchmark_scenarios_on_other_episodes():
     """`configs/collect/occlusion.yaml` is extra data for the `occlusion` benchmark: exactly its scenarios, other
     episodes than the default dataset's, and the contrast plan that `loss.contrast_weight` reads."""
-    from d2p_rl.evaluate import load_benchmark
-
     occlusion = load_config(CollectConfig, "collect", "occlusion")
     default = load_config(CollectConfig, "collect", "default")
     routes = load_benchmark("occlusion").routes

@@ -7,24 +7,13 @@
 # 6.12 DS above `single` fine-tuned the same way (SE 1.85), D2P's own DS unchanged and `single` 1.7 lower; with
 # another fine-tune seed at two of the four bases the gap is 4.63 (SE 1.72).
 # ~2-2.5 min, ~49.7k samples, ~2.9 GB.
-episodes: 160
+# Only what differs from CollectConfig's defaults (which `default.yaml` writes out: 160 episodes, the same V2X ranges
+# and DART perturbations).
 seed: 33
 scenarios: [ghost_pedestrian, vru_emerging, right_turn_vru, occluded_crossing]
 env:
-  n_vehicles: 3
-  duration: 25.0
-latency_ms: [0, 200, 400, 600]
-packet_loss: [0.0, 0.2]
-pose_noise: [0.0, 0.6]
-comm_range: 150.0
-policy: expert
+  duration: 25.0  # [s]
 contrast: expert_ego
 workers: 2
-labels: plan
 perturb:
-  prob: 0.5
   stop_prob: 0.3  # a third of the perturbed segments brake to a standstill instead
-  segment: 2.0  # [s]
-  speed_scale: [0.6, 1.35]
-  lateral: 0.8  # [m]
-  ramp: 5

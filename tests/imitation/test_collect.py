@@ -283,10 +283,9 @@ def test_occlusion_config_collects_the_occlusion_benchmark_scenarios_on_other_ep
     routes = load_benchmark("occlusion").routes
     assert sorted(occlusion.scenarios) == sorted({r.scenario for r in routes})
     assert occlusion.seed != default.seed
-    specs = [episode_spec(occlusion, i) for i in range(occlusion.episodes)]
-    defaults = {episode_spec(default, i).env_seed for i in range(default.episodes)}
-    assert not defaults & {s.env_seed for s in specs}
-    assert not {s.env_seed for s in specs} & {r.seed for r in routes}  # no held-out benchmark episode
+    seeds = {episode_spec(occlusion, i).env_seed for i in range(occlusion.episodes)}
+    assert not seeds & {episode_spec(default, i).env_seed for i in range(default.episodes)}
+    assert not seeds & {r.seed for r in routes}  # no held-out benchmark episode
     assert occlusion.contrast == "expert_ego" and occlusion.perturb.stop_prob > 0
 
 
@@ -339,8 +338,7 @@ def test_stop_perturbation_brings_the_vehicles_to_a_standstill_while_the_labels_
         assert (speed[mine & (step >= 10)] < 0.3).all()  # stopped after 2 s
     standing = np.nonzero(speed < 0.3)[0]
     wps, valid = ds.column("waypoints", standing), ds.column("waypoints_valid", standing).all(-1)  # (N, T_f, 2), (N,)
-    path = np.concatenate([np.zeros_like(wps[:, :1]), wps], axis=1)  # (N, T_f + 1, 2) from the origin
-    lengths = np.linalg.norm(np.diff(path, axis=1), axis=-1).sum(-1)[valid]  # (N_valid,) [m]
+    lengths = np.linalg.norm(np.diff(wps, axis=1, prepend=0.0), axis=-1).sum(-1)[valid]  # (N_valid,) [m] from origin
     assert lengths.max() > 2.0  # the labels are the expert's own plans from standstill: it would go
 
 

@@ -21,7 +21,7 @@ import multiprocessing as mp
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -251,6 +251,8 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
 def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | None = None,
                         label: str | None = None) -> dict:
     """Run the benchmark with a trained planner driving every vehicle, its plans fused as ``cfg.ensemble`` says."""
-    from d2p_rl.imitation.policy import CheckpointPolicyFactory
+    from d2p_rl.imitation.policy import CheckpointPolicyFactory, drawn_for
 
-    return evaluate_policy(cfg, CheckpointPolicyFactory(checkpoint, cfg.ensemble), out, label=label)
+    factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble)
+    cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"evaluate: {checkpoint}"))
+    return evaluate_policy(cfg, factory, out, label=label)

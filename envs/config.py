@@ -60,6 +60,7 @@ class EnvConfig:
     building_setback: float = 7.5  # [m] from the intersection axes to the buildings' inner corners
     building_size: float = 32.0  # [m] side of each square corner building
     n_rays: int = 360  # rays of the line-of-sight computation per view
+    vru_margin: float = 0.0  # [m] seen cyclists and pedestrians are drawn this much larger on every side (rasters only)
     target_distance: float = 10.0  # [m] the target point lies this far ahead along the route
     route_exit_length: float = 30.0  # [m] the route ends this far into the exit lane
     blocked_time: float = 8.0  # [s] no progress for this long ends the route (agent blocked)
@@ -80,6 +81,7 @@ class EnvConfig:
         check_range("env.duration", self.duration, 0.2)
         check_range("env.traffic_scale", self.traffic_scale, 0.0)
         check_range("env.n_rays", self.n_rays, 8)
+        check_range("env.vru_margin", self.vru_margin, 0.0)
         check_range("env.target_distance", self.target_distance, 0.5)
         check_range("env.blocked_time", self.blocked_time, 0.2)
         check_range("env.route_deviation", self.route_deviation, 0.5)

@@ -128,7 +128,8 @@ class V2XParallelEnv(ParallelEnv):
         self.buildings = (corner_buildings(self.config.building_setback, self.config.building_size)
                           if self.config.buildings else [])
         self.static_map = StaticMap.from_road(self.world.road.network, self.buildings)
-        self.rasterizer = Rasterizer(self.static_map, S.EGO_GRID, S.RSU_GRID, n_rays=self.config.n_rays)
+        self.rasterizer = Rasterizer(self.static_map, S.EGO_GRID, S.RSU_GRID, n_rays=self.config.n_rays,
+                                     vru_margin=self.config.vru_margin)
         self._lanes = [lane for to in self.world.road.network.graph.values() for ls in to.values() for lane in ls]
         self._seed_rng = np.random.default_rng()
         self.frames_per_step = self.config.simulation_frequency // 5

@@ -482,9 +482,13 @@ class Rasterizer:
         n_rays: int = 360,
         world_res: float = 0.25,
         route_width: float | None = None,
+        vru_margin: float = 0.0,
     ) -> None:
         if n_rays < 1:
             raise ValueError(f"n_rays must be positive, got {n_rays}")
+        if vru_margin < 0.0:
+            raise ValueError(f"vru_margin must be >= 0 [m], got {vru_margin}")
+        self.vru_margin = float(vru_margin)
         self.static = static
         self.ego_grid = ego_grid
         self.rsu_grid = rsu_grid
@@ -747,7 +751,38 @@ class Rasterizer:
         if len(pix):
             shown = visible[pix]
             pix, obj = pix[shown], obj[shown]
+        if self.vru_margin > 0.0 and len(pix):
+            pix, obj = self._inflate_vrus(tab, fo, objects, visible, pix, obj)
         return _Scene(cells, static, visible, pix, obj)
+
+    def _inflate_vrus(
+        self,
+        tab: _GridTables,
+        fo: _FrameObjects,
+        objects: Objects,
+        visible: np.ndarray,
+        pix: np.ndarray,
+        obj: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Redraw each shown cyclist and pedestrian with its box grown by ``vru_margin`` on every side.
+
+        A pedestrian is 0.6 m across: one pixel of the 1 m RSU raster, the one cue the RSU alone has on the
+        ghost routes (README, session 33). Only VRUs already shown (a pixel of their true box visible) are
+        grown, and only into visible pixels, so the margin makes a seen VRU larger but never reveals a
+        hidden one.
+        """
+        seen = np.unique(obj[objects.is_vru[obj]])
+        if not len(seen):
+            return pix, obj
+        m = self.vru_margin
+        hl, hw = fo.hl.copy(), fo.hw.copy()
+        hl[seen] += m
+        hw[seen] += m
+        grown = _FrameObjects(fo.centre, fo.fx, fo.fy, hl, hw, np.hypot(hl, hw))
+        gpix, gobj = self._object_pixels(tab, grown, seen)
+        keep = visible[gpix]
+        rest = ~objects.is_vru[obj]
+        return np.concatenate([pix[rest], gpix[keep]]), np.concatenate([obj[rest], gobj[keep]])
 
     def visibility(
         self,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -213,9 +213,10 @@ def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path 
     plans fused as ``cfg.ensemble`` says (as ``d2p-rl evaluate --checkpoint`` drives it), and write
     ``episode.<format>``, ``trace.csv`` (:func:`trace_rows`), ``config.yaml`` and ``summary.json`` to ``out``."""
     if checkpoint is not None:
-        from d2p_rl.imitation.policy import CheckpointPolicyFactory  # torch only when a planner drives
+        from d2p_rl.imitation.policy import CheckpointPolicyFactory, drawn_for  # torch only when a planner drives
 
         factory, driver = CheckpointPolicyFactory(checkpoint, cfg.ensemble), f"checkpoint {checkpoint}"
+        cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"render: {checkpoint}"))
     else:
         factory, driver = POLICIES[cfg.policy], cfg.policy
     out = Path(out) if out is not None else Path("runs/render")

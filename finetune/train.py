@@ -31,7 +31,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -52,6 +52,7 @@ from d2p_rl.finetune.env import EnvFactory, check_disjoint_seeds
 from d2p_rl.finetune.features import GROUP, PlannerSplit, freeze_for_finetuning
 from d2p_rl.finetune.modules import build_actor, build_critic, build_policy, uses_held_noise
 from d2p_rl.imitation.losses import router_stats
+from d2p_rl.imitation.policy import drawn_for, observation_settings
 from d2p_rl.imitation.train import MetricsLog
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig
@@ -285,6 +286,8 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     # planner: frozen trunk, trainable decoder + routers; the imitation policy as the anchor's reference ------
     planner, ckpt = load_planner(out / "last.pt" if last is not None else cfg.checkpoint)
     model_config = ckpt["model_config"]
+    observation = observation_settings(ckpt)
+    cfg = replace(cfg, env=drawn_for(cfg.env, observation, f"finetune: {cfg.checkpoint or out}"))
     init_checkpoint = last.get("init_checkpoint", "") if last is not None else cfg.checkpoint
     reference_planner = copy.deepcopy(planner)
     policy_params = freeze_for_finetuning(planner)
@@ -322,7 +325,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
                 "kind": "finetune", "algo": cfg.algo, "algo_state": algorithm.state_dict(),
                 "reference": {n: named[n].detach().clone() for n in names}, "iteration": iteration,
                 "frames": frames, "best_ds": best_ds, "baseline_ds": baseline_ds, "elapsed_s": elapsed,
-                "init_checkpoint": init_checkpoint, "rng": _rng_state()}
+                "init_checkpoint": init_checkpoint, "rng": _rng_state(), "observation": observation}
 
     log = MetricsLog(out, True)
     log.truncate(iteration)

@@ -668,6 +668,12 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     ``out`` must not hold a dataset yet. Prints and returns throughput (samples/s) and bytes per sample.
     """
     root = Path(out) if out is not None else _default_out()
+    if cfg.driver:  # DAgger: the env draws the rasters as the driving planner was trained to read them
+        from d2p_rl.checkpoint import load_checkpoint
+        from d2p_rl.imitation.policy import drawn_for, observation_settings
+
+        observation = observation_settings(load_checkpoint(cfg.driver))
+        cfg = dataclasses.replace(cfg, env=drawn_for(cfg.env, observation, f"collect: driver {cfg.driver}"))
     has_dataset = (root / MANIFEST).is_file() or bool(discover_episodes(root))
     if has_dataset and not resume:
         raise ConfigError(f"{root} already holds a dataset; pass --resume to continue it or choose another --out")

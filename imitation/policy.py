@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -15,6 +17,37 @@ from d2p_rl.envs.world import pose_of
 from d2p_rl.imitation.ensemble import EnsembleConfig, PlanEnsemble
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig
+
+E = TypeVar("E")
+
+# How the rasters a planner reads are drawn (the env keys that change observations, not the scene): recorded
+# in every planner checkpoint from its training data; checkpoints written before it was recorded drew them so.
+DEFAULT_OBSERVATION: dict[str, float] = {"vru_margin": 0.0}  # [m] env.vru_margin
+
+
+def observation_settings(ckpt: dict) -> dict[str, float]:
+    """The env settings a checkpoint's planner was trained to read (``DEFAULT_OBSERVATION`` keys)."""
+    return {**DEFAULT_OBSERVATION, **{k: float(v) for k, v in ckpt.get("observation", {}).items()}}
+
+
+def check_observation(observation: dict[str, float], env_config, what: str) -> None:
+    """Raise when ``env_config`` draws rasters other than those ``observation`` describes: a planner trained
+    on pedestrians drawn 2.6 m wide would read a 0.6 m one as nothing."""
+    for key, want in observation.items():
+        have = float(getattr(env_config, key))
+        if abs(have - want) > 1e-9:
+            raise ValueError(f"{what} was trained on rasters drawn with env.{key}={want:g}; this env draws "
+                             f"env.{key}={have:g} (pass env.{key}={want:g})")
+
+
+def drawn_for(env_config: E, observation: dict[str, float], what: str) -> E:
+    """``env_config`` drawing the rasters as ``observation`` says (the env a planner trained on them must drive
+    in); says so on stdout when that changes a setting."""
+    if all(abs(float(getattr(env_config, k)) - v) <= 1e-9 for k, v in observation.items()):
+        return env_config
+    print(f"{what} was trained on rasters drawn with " + ", ".join(f"env.{k}={v:g}" for k, v in observation.items())
+          + "; the env draws them so")
+    return replace(env_config, **observation)
 
 
 def planner_from_checkpoint(path: Path | str) -> tuple[torch.nn.Module, dict]:
@@ -39,17 +72,22 @@ class PlannerPolicy:
     when ``ensemble`` is enabled)."""
 
     def __init__(self, planner: torch.nn.Module, device: torch.device | str = "cpu",
-                 ensemble: EnsembleConfig | None = None) -> None:
+                 ensemble: EnsembleConfig | None = None, observation: dict[str, float] | None = None,
+                 name: str = "the planner") -> None:
         self.planner = planner.to(device).eval()
         self.device = device
         self.ensemble = PlanEnsemble(ensemble) if ensemble is not None and ensemble.enabled else None
+        self.observation = dict(DEFAULT_OBSERVATION if observation is None else observation)
+        self.name = name
 
     @classmethod
     def from_checkpoint(cls, path: Path | str, device: str = "cpu",
                         ensemble: EnsembleConfig | None = None) -> PlannerPolicy:
-        return cls(planner_from_checkpoint(path)[0], device, ensemble)
+        planner, ckpt = planner_from_checkpoint(path)
+        return cls(planner, device, ensemble, observation_settings(ckpt), name=str(path))
 
     def reset(self, env) -> None:
+        check_observation(self.observation, env.config, self.name)
         if self.ensemble is not None:
             self.ensemble.reset()
 
@@ -75,7 +113,8 @@ class CheckpointPolicyFactory:
     def __init__(self, path: Path | str, ensemble: EnsembleConfig | None = None) -> None:
         self.path = str(path)
         self.ensemble = ensemble
-        planner_from_checkpoint(self.path)  # fail here, in the parent process, on a bad checkpoint
+        # fail here, in the parent process, on a bad checkpoint
+        self.observation = observation_settings(planner_from_checkpoint(self.path)[1])
 
     def __call__(self) -> PlannerPolicy:
         return PlannerPolicy.from_checkpoint(self.path, ensemble=self.ensemble)

@@ -76,6 +76,7 @@ from d2p_rl.imitation.losses import (
     starts,
     waypoint_l1,
 )
+from d2p_rl.imitation.policy import DEFAULT_OBSERVATION
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig, load_planner_config
 from d2p_rl.model.fusion import rsu_link
@@ -697,17 +698,33 @@ def _rng_state() -> dict:
 
 def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig, opt, sched, step: int,
                      epoch: int, stage: int, best_ade: float, centres: torch.Tensor, scale: torch.Tensor,
-                     scenario_names: list[str], ema: WeightAverage | None = None, averaged: bool = False) -> dict:
+                     scenario_names: list[str], ema: WeightAverage | None = None, averaged: bool = False,
+                     observation: dict[str, float] | None = None) -> dict:
     """The checkpoint payload. With a weight average ``ema`` it is stored as ``ema``; ``averaged`` puts it in
-    ``model`` too (``best.pt``: what drives), otherwise ``model`` holds the live weights (``last.pt``: resumable)."""
+    ``model`` too (``best.pt``: what drives), otherwise ``model`` holds the live weights (``last.pt``: resumable).
+    ``observation`` holds how the training data's rasters were drawn (``imitation.policy.observation_settings``), so
+    that every env the planner later drives in draws them the same way."""
     model = ema.module_state() if ema is not None and averaged else planner.state_dict()
     payload = {"model": model, "model_config": to_dict(mcfg), "config": to_dict(cfg),
                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
                "stage": stage, "best_ade": best_ade, "kmeans_centres": centres.cpu(), "kmeans_scale": scale.cpu(),
-               "scenario_names": scenario_names, "rng": _rng_state(), "averaged": averaged}
+               "scenario_names": scenario_names, "rng": _rng_state(), "averaged": averaged,
+               "observation": dict(observation or DEFAULT_OBSERVATION)}
     if ema is not None:
         payload["ema"] = ema.state_dict()
     return payload
+
+
+def dataset_observation(parts: Sequence[ExpertDataset]) -> dict[str, float]:
+    """How the rasters of ``parts`` were drawn (their collect config's ``env.vru_margin``); datasets drawn
+    differently cannot train one planner (the same road user would look two ways)."""
+    margins = {str(d.root): float(d.manifest.get("config", {}).get("env", {}).get("vru_margin", 0.0)) for d in parts}
+    if len(set(margins.values())) > 1:
+        raise ConfigError("the datasets draw cyclists and pedestrians with different env.vru_margin ("
+                          + ", ".join(f"{r}: {m:g} m" for r, m in margins.items())
+                          + "); collect them with one value (pass data_overrides=['env.vru_margin=M'] to imitate "
+                          "so that its DAgger rounds match)")
+    return {**DEFAULT_OBSERVATION, "vru_margin": next(iter(margins.values()))}
 
 
 def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None = None,
@@ -807,6 +824,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                       "than the one its closed-loop evaluation uses (collect the data again to match)", stacklevel=2)
     if len(dataset) == 0:
         raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
+    observation = dataset_observation(parts)
     scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
     with_contrast = [bool(d.manifest.get("config", {}).get("contrast")) for d in parts]  # collect contrast=...
     contrast = any(with_contrast)
@@ -917,7 +935,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         if ddp.main:
             save_checkpoint(out / name, build_checkpoint(planner, mcfg, cfg, opt, sched, step, epoch, stage, best_ade,
                                                          centres, scale, dataset.scenario_names, ema,
-                                                         averaged=name == "best.pt"))
+                                                         averaged=name == "best.pt", observation=observation))
 
     bar = tqdm(total=total_steps, initial=start_step, desc="imitate", unit="step", disable=not ddp.main)
     last_val: dict[str, Any] = {}

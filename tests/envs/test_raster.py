@@ -311,3 +311,63 @@ def test_rsu_sensor_inside_building_sees_nothing():
     assert not ras.visibility((0.0, 0.0, 0.0), spaces.RSU_GRID, raster.Objects.empty(), use_objects=False).any()
     vis = ras.visibility((10.0, 0.0, 0.0), spaces.RSU_GRID, raster.Objects.empty(), use_objects=False)
     assert vis.mean() > 0.5
+
+
+def pedestrian(xy, **kw) -> dict:
+    return {"xy": xy, "length": 0.6, "width": 0.6, "vru": True, **kw}
+
+
+def test_vru_margin_grows_seen_vrus_only_and_leaves_everything_else_alone(empty_map):
+    pose = (0.0, 0.0, 0.0)
+    scene = objects([{"xy": (10.0, 0.0)}, pedestrian((20.0, 6.0)), cyclist((15.0, -9.0))])
+    plain = raster.Rasterizer(empty_map).ego_view(pose, scene)
+    grown = raster.Rasterizer(empty_map, vru_margin=1.0).ego_view(pose, scene)
+    # a 0.6 m pedestrian is one 0.75 m pixel; grown by 1 m a side it covers the pixel centres within
+    # its 2.6 m square: at least 3 x 3 of them
+    ped = np.zeros((H, W), bool)
+    r, c = pixel_of(spaces.EGO_GRID, pose, (20.0, 6.0))
+    ped[r - 3:r + 4, c - 3:c + 4] = True
+    assert (plain[EGO["vrus"]] & ped).sum() == 1
+    assert (grown[EGO["vrus"]] & ped).sum() >= 9
+    assert (grown[EGO["vrus"]] >= plain[EGO["vrus"]]).all()  # only ever adds pixels
+    # the grown cyclist pixels carry its velocity code where it is drawn; cars and static layers do not move
+    for name in ("drivable", "lane_lines", "vehicles", "visibility"):
+        assert (grown[EGO[name]] == plain[EGO[name]]).all(), name
+    zero = raster.Rasterizer(empty_map, vru_margin=0.0).ego_view(pose, scene)
+    assert (zero == plain).all()
+    with pytest.raises(ValueError, match="vru_margin"):
+        raster.Rasterizer(empty_map, vru_margin=-0.5)
+
+
+def test_vru_margin_never_reveals_a_hidden_vru_nor_draws_into_shadow():
+    pose = (0.0, 0.0, 0.0)
+    building = square(10.0, 0.0, 2.0)  # 8..12 m straight ahead, 4 m wide
+    # hidden: straight behind the building; peeking: its true box is seen, its grown box reaches into the shadow
+    hidden = objects([pedestrian((20.0, 0.0))])
+    ras = raster.Rasterizer(raster.StaticMap([], [], [], [building]), vru_margin=1.5)
+    assert not ras.ego_view(pose, hidden)[EGO["vrus"]].any()
+    peeking = objects([pedestrian((20.0, 5.6))])
+    view = ras.ego_view(pose, peeking)
+    assert view[EGO["vrus"]].any()
+    assert not (view[EGO["vrus"]].astype(bool) & ~view[EGO["visibility"]].astype(bool)).any()
+
+
+def test_env_vru_margin_reaches_both_rasters():
+    from d2p_rl.envs import V2XParallelEnv
+    from d2p_rl.envs.config import EnvConfig
+
+    counts = {}
+    for m in (0.0, 1.0):
+        env = V2XParallelEnv(EnvConfig(scenario="ghost_pedestrian", n_vehicles=1, vru_margin=m))
+        env.reset(seed=10000)
+        rsu = ego = 0
+        for _ in range(25):  # the pedestrian appears to the RSU ~2 s in and to the ego ~1.2 s later
+            env.step({a: np.zeros(env.action_space(a).shape, np.float32) + np.linspace(0.5, 5.0, 10)[:, None]
+                      * np.array([1.0, 0.0], np.float32) if a.startswith("vehicle") else env.action_space(a).sample()
+                      for a in env.agents})
+            rsu += int((env.rsu_history[-1][RSU["vrus"]] > 0).sum())
+            ego += int((env.vehicles["vehicle_0"].history[-1][EGO["vrus"]] > 0).sum())
+        counts[m] = (rsu, ego)
+    assert counts[0.0][0] > 0 and counts[1.0][0] >= 5 * counts[0.0][0]
+    with pytest.raises(ValueError, match="env.vru_margin"):
+        EnvConfig(vru_margin=-1.0)

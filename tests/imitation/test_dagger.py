@@ -143,3 +143,19 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     imitate(merge_config(ImitateConfig, {**base, "dagger": {"rounds": 1, "episodes": 1, "epochs": 1}}),
             out=fresh, data=tmp_path / "data")
     assert (fresh / "config.yaml").is_file() and (fresh / "round_0" / "best.pt").is_file()
+
+
+def test_dagger_data_is_drawn_as_its_driver_was_trained(driver, tmp_path):
+    """A driver trained on cyclists and pedestrians drawn 1 m larger collects its DAgger data drawn so, even
+    when the collect config says otherwise: its rasters and the dataset's manifest both follow the checkpoint."""
+    from d2p_rl.checkpoint import save_checkpoint
+
+    ckpt = load_checkpoint(driver)
+    ckpt["observation"] = {"vru_margin": 1.0}
+    grown = save_checkpoint(tmp_path / "grown.pt", ckpt)
+    cfg = _dagger_cfg(grown, driver_mix=0.0)
+    assert cfg.env.vru_margin == 0.0
+    collect(cfg, out=tmp_path / "data")
+    manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
+    assert manifest["config"]["env"]["vru_margin"] == 1.0
+    assert ExpertDataset(tmp_path / "data").manifest["config"]["env"]["vru_margin"] == 1.0

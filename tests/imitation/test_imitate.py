@@ -515,3 +515,41 @@ def test_single_baseline_is_trained_exactly_like_the_default():
     default, single = (to_dict(load_config(ImitateConfig, "imitate", name)) for name in ("default", "single"))
     assert single.pop("model") == ["default", "single"] and default.pop("model") == ["default"]
     assert single == default
+
+
+def _data_drawn_with(data, root, margin: float):
+    """A copy of ``data`` whose manifest says its rasters were drawn with ``env.vru_margin=margin``."""
+    import json
+    import shutil
+
+    shutil.copytree(data, root)
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["config"]["env"]["vru_margin"] = margin
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def test_checkpoint_records_how_its_rasters_were_drawn_and_the_env_must_draw_them_so(data, tmp_path):
+    from d2p_rl.envs import V2XParallelEnv
+    from d2p_rl.envs.config import EnvConfig
+    from d2p_rl.evaluate import EvalConfig, evaluate_checkpoint
+    from d2p_rl.imitation.policy import PlannerPolicy, drawn_for, observation_settings
+
+    grown = _data_drawn_with(data, tmp_path / "grown", 1.0)
+    imitate(_cfg(max_steps=1), out=tmp_path / "run", data=grown)
+    for name in ("best.pt", "last.pt"):
+        assert observation_settings(load_checkpoint(tmp_path / "run" / name)) == {"vru_margin": 1.0}
+    assert observation_settings({}) == {"vru_margin": 0.0}  # checkpoints from before it was recorded
+    # a planner never drives rasters drawn otherwise than those it was trained on
+    policy = PlannerPolicy.from_checkpoint(tmp_path / "run" / "best.pt")
+    with pytest.raises(ValueError, match=r"env.vru_margin=1; this env draws env.vru_margin=0"):
+        policy.reset(V2XParallelEnv(EnvConfig(scenario="ghost_pedestrian")))
+    policy.reset(V2XParallelEnv(drawn_for(EnvConfig(scenario="ghost_pedestrian"), policy.observation, "test")))
+    # ... and evaluate draws them so by itself (the policy's reset would raise otherwise)
+    cfg = load_config(EvalConfig, "evaluate", "smoke", ["benchmark=smoke"])
+    assert cfg.env.vru_margin == 0.0
+    summary = evaluate_checkpoint(cfg, tmp_path / "run" / "best.pt", tmp_path / "eval")
+    assert summary["n_failed"] == 0 and summary["n_routes"] > 0
+    # two datasets drawn differently cannot train one planner
+    with pytest.raises(ConfigError, match="env.vru_margin"):
+        imitate(_cfg(max_steps=1, extra_data=[str(data)]), out=tmp_path / "mixed", data=grown)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,17 +86,14 @@ def probe(cfg: ProbeConfig, out: Path | None = None, checkpoint: str | None = No
     ``summary.json`` (per case, overall and per scenario) and ``config.yaml`` to ``out`` and prints a table."""
     from d2p_rl.envs import parallel_env
     from d2p_rl.evaluate import load_benchmark, resolve_env
-    from d2p_rl.imitation.policy import CheckpointPolicyFactory, batch_observations
+    from d2p_rl.imitation.policy import CheckpointPolicyFactory, batch_observations, drawn_for
 
     if not checkpoint:
         raise ConfigError("probe needs --checkpoint: the planner checkpoint (.pt) to probe")
     factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble)
+    cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"probe: {checkpoint}"))  # as evaluate does
     bench = load_benchmark(cfg.benchmark)
     env_kw, channel = resolve_env(cfg, bench)
-    if any(abs(float(env_kw[k]) - v) > 1e-9 for k, v in factory.observation.items()):
-        print(f"probe: {checkpoint} was trained on rasters drawn with "
-              + ", ".join(f"env.{k}={v:g}" for k, v in factory.observation.items()) + "; the env draws them so")
-        env_kw.update(factory.observation)
     routes = []
     for s in cfg.scenarios:
         mine = [r for r in bench.routes if r.scenario == s][:cfg.routes]

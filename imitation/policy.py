@@ -30,20 +30,26 @@ def observation_settings(ckpt: dict) -> dict[str, float]:
     return {**DEFAULT_OBSERVATION, **{k: float(v) for k, v in ckpt.get("observation", {}).items()}}
 
 
+def _mismatch(observation: dict[str, float], env_config) -> dict[str, float]:
+    """The keys of ``observation`` that ``env_config`` draws otherwise, with the env's value."""
+    return {k: float(getattr(env_config, k)) for k, want in observation.items()
+            if abs(float(getattr(env_config, k)) - want) > 1e-9}
+
+
 def check_observation(observation: dict[str, float], env_config, what: str) -> None:
     """Raise when ``env_config`` draws rasters other than those ``observation`` describes: a planner trained
     on pedestrians drawn 2.6 m wide would read a 0.6 m one as nothing."""
-    for key, want in observation.items():
-        have = float(getattr(env_config, key))
-        if abs(have - want) > 1e-9:
-            raise ValueError(f"{what} was trained on rasters drawn with env.{key}={want:g}; this env draws "
-                             f"env.{key}={have:g} (pass env.{key}={want:g})")
+    bad = _mismatch(observation, env_config)
+    if bad:
+        key, have = next(iter(bad.items()))
+        raise ValueError(f"{what} was trained on rasters drawn with env.{key}={observation[key]:g}; this env draws "
+                         f"env.{key}={have:g} (pass env.{key}={observation[key]:g})")
 
 
 def drawn_for(env_config: E, observation: dict[str, float], what: str) -> E:
     """``env_config`` drawing the rasters as ``observation`` says (the env a planner trained on them must drive
     in); says so on stdout when that changes a setting."""
-    if all(abs(float(getattr(env_config, k)) - v) <= 1e-9 for k, v in observation.items()):
+    if not _mismatch(observation, env_config):
         return env_config
     print(f"{what} was trained on rasters drawn with " + ", ".join(f"env.{k}={v:g}" for k, v in observation.items())
           + "; the env draws them so")

@@ -718,13 +718,15 @@ def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig
 def dataset_observation(parts: Sequence[ExpertDataset]) -> dict[str, float]:
     """How the rasters of ``parts`` were drawn (their collect config's ``env.vru_margin``); datasets drawn
     differently cannot train one planner (the same road user would look two ways)."""
-    margins = {str(d.root): float(d.manifest.get("config", {}).get("env", {}).get("vru_margin", 0.0)) for d in parts}
-    if len(set(margins.values())) > 1:
-        raise ConfigError("the datasets draw cyclists and pedestrians with different env.vru_margin ("
-                          + ", ".join(f"{r}: {m:g} m" for r, m in margins.items())
-                          + "); collect them with one value (pass data_overrides=['env.vru_margin=M'] to imitate "
-                          "so that its DAgger rounds match)")
-    return {**DEFAULT_OBSERVATION, "vru_margin": next(iter(margins.values()))}
+    drawn = {str(d.root): {k: float(d.manifest.get("config", {}).get("env", {}).get(k, v))
+                           for k, v in DEFAULT_OBSERVATION.items()} for d in parts}
+    for key in DEFAULT_OBSERVATION:
+        if len({o[key] for o in drawn.values()}) > 1:
+            raise ConfigError(f"the datasets draw their rasters with different env.{key} ("
+                              + ", ".join(f"{r}: {o[key]:g}" for r, o in drawn.items())
+                              + f"); collect them with one value (pass data_overrides=['env.{key}=...'] to imitate "
+                              "so that its DAgger rounds match)")
+    return next(iter(drawn.values()))
 
 
 def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None = None,

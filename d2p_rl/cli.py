@@ -132,10 +132,25 @@ def _flag_values(cmd: Command, args: argparse.Namespace) -> dict[str, Any]:
             for flag in cmd.flags}
 
 
+def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """Parse ``argv`` with the ``key=value`` overrides allowed anywhere among the flags.
+
+    argparse gives a ``nargs="*"`` positional only the first run of positionals, so ``imitate a=1 --data D b=2``
+    would reject ``b=2``; the leftover ``key=value`` tokens are appended to the overrides in the order given (a
+    later one wins, as on the command line), anything else is still an unrecognised argument."""
+    args, extra = parser.parse_known_args(argv)
+    stray = [tok for tok in extra if tok.startswith("-") or "=" not in tok]
+    if stray or (extra and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
+    if extra:
+        args.overrides = [*args.overrides, *extra]
+    return args
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     commands = available_commands()
     parser = build_parser(commands)
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
     if not args.command:
         parser.print_help()
         return 2

@@ -50,3 +50,25 @@ def test_bad_override_is_a_clear_error(capsys):
 def test_console_script_help():
     out = subprocess.run([sys.executable, "-m", "d2p_rl", "--help"], capture_output=True, text=True, check=True)
     assert "render" in out.stdout and "bench" in out.stdout
+
+
+def test_overrides_may_follow_flags(monkeypatch):
+    """``key=value`` overrides before and after ``--config`` / ``--out`` all reach the config, in order."""
+    import d2p_rl.cli as cli
+
+    seen = {}
+    monkeypatch.setattr(cli, "run_command", lambda name, config, overrides, out, **flags: seen.update(
+        name=name, config=config, overrides=list(overrides), out=out))
+    assert main(["render", "env.n_vehicles=2", "--config", "smoke", "--out", "x", "env.n_vehicles=3",
+                 "seed=1"]) == 0
+    assert seen["overrides"] == ["env.n_vehicles=2", "env.n_vehicles=3", "seed=1"]
+    assert seen["config"] == "smoke" and str(seen["out"]) == "x"
+
+
+def test_stray_argument_is_still_rejected(capsys):
+    with pytest.raises(SystemExit):
+        main(["render", "--config", "smoke", "--bogus", "1"])
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["render", "a=1", "--config", "smoke", "stray"])
+    assert "unrecognized arguments: stray" in capsys.readouterr().err

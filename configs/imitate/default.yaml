@@ -1,9 +1,12 @@
-# The D2P planner (configs/model/default.yaml) trained by imitation on the default expert dataset
-# (configs/collect/default.yaml, collected first unless --data is given), then evaluated in closed loop.
-# Aimed at <= 30 minutes on the 2-core CPU, dataset included: measured 29.6 min from nothing on the AVX2-only box
-# (fp32, ~280-300 training samples/s with the allocator tuned, d2p_rl/runtime.py: README session 21; 29.1 min
-# before keyframe_speed_change, 39.7 min before the allocator), 25-29 min on one with native bf16 (sessions 8-9).
-model: [default]
+# The D2P planner trained by imitation on the default expert dataset (configs/collect/default.yaml, collected
+# first unless --data is given), then evaluated in closed loop. Aimed at <= 30 minutes on the 2-core CPU, dataset
+# included: the paper's D2P (`model=[default]`) took 29.6 min from nothing on the AVX2-only box on a fast day (fp32,
+# ~280-300 training samples/s with the allocator tuned, d2p_rl/runtime.py: README session 21) and 37.1 min on a slow
+# one (session 34); this recipe trains at ~210 samples/s there: 35.5 min given the data plus 3.2 min of collection.
+# D2P with the RSU's objects also merged into the ego stream's raster (configs/model/d2p_late.yaml): the only
+# variant whose plans follow a pedestrian only the RSU shows (`d2p-rl probe`), +5.33 / +11.19 DS over `single` on
+# `occlusion` at seeds 0 / 1 (README, session 35); `model=[default]` is the paper's D2P.
+model: [default, d2p_late]
 data: default
 epochs: 4
 batch_size: 64

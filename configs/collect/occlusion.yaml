@@ -13,7 +13,7 @@ seed: 33
 scenarios: [ghost_pedestrian, vru_emerging, right_turn_vru, occluded_crossing]
 env:
   duration: 25.0  # [s]
-  vru_margin: 1.0  # [m] seen pedestrians and cyclists drawn 1 m larger: a 0.6 m pedestrian is 6-9 pixels, not one (README, sessions 34-35; the checkpoint records it)
+  vru_margin: 1.0  # [m] as default.yaml: datasets drawn with different margins cannot train one planner
 contrast: expert_ego
 workers: 2
 perturb:

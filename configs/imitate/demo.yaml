@@ -1,7 +1,5 @@
 # `make demo`: the default D2P planner for two epochs on the demo dataset, then the default benchmark.
-# D2P with the RSU's objects also merged into the ego stream's raster (configs/model/d2p_late.yaml): the only
-# variant whose plans follow a pedestrian only the RSU shows (`d2p-rl probe`), +5.33 / +11.19 DS over `single` on
-# `occlusion` at seeds 0 / 1 (README, session 35); `model=[default]` is the paper's D2P.
+# The model of default.yaml (D2P + the RSU's objects merged into the ego raster); `model=[default]` is the paper's.
 model: [default, d2p_late]
 data: demo
 epochs: 2

@@ -202,6 +202,11 @@ class DaggerConfig:
     mix: float = 0.3  # probability that the expert drives a vehicle's 2 s segment instead of the planner
     seed: int = 1000  # collection seed of round r: seed + r (the expert dataset's is its own config's)
     epochs: int = 2  # training epochs per round, over the union of the datasets
+    # share of the earlier datasets' training samples each epoch of a round trains on, beside all of the newest
+    # round's (a fresh seeded draw per epoch, the same on every DDP rank and after --resume). 1 = classic DAgger
+    # aggregation (every sample every epoch); 0.25 cuts a round's steps 2-3x: by then the expert data has been
+    # seen 4-6 times, the new states of the planner's own mistakes not at all
+    replay: float = 1.0
     lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
     ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's
     # temporal ensembling (d2p_rl.imitation.ensemble); window 1 = its plans as predicted
@@ -212,6 +217,7 @@ class DaggerConfig:
         check_range("dagger.mix", self.mix, 0.0, 1.0)
         check_range("dagger.seed", self.seed, 0)
         check_range("dagger.epochs", self.epochs, 1)
+        check_range("dagger.replay", self.replay, 0.0, 1.0)
         check_range("dagger.lr_scale", self.lr_scale, 0.0)
 
 
@@ -342,6 +348,22 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.nda
     n_full = n // batch_size
     batches = [perm[i * batch_size:(i + 1) * batch_size] for i in range(n_full)]
     return batches or [perm]
+
+
+REPLAY_STREAM = 7  # numpy seed stream of the per-epoch replay draw (epoch_train_indices)
+
+
+def epoch_train_indices(train_idx: np.ndarray, new_start: int, replay: float, seed: int,
+                        epoch: int) -> np.ndarray:
+    """The training samples of one epoch: every index >= ``new_start`` (the newest dataset) and a draw of
+    ``round(replay * n_old)`` of the earlier ones, seeded by (seed, epoch), in index order. ``replay = 1``
+    returns ``train_idx`` itself (:attr:`DaggerConfig.replay`)."""
+    if replay >= 1.0:
+        return train_idx
+    old, new = train_idx[train_idx < new_start], train_idx[train_idx >= new_start]
+    k = int(round(replay * len(old)))
+    pick = np.sort(np.random.default_rng([seed, epoch, REPLAY_STREAM]).choice(len(old), k, replace=False))
+    return np.concatenate([old[pick], new])
 
 
 def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
@@ -768,7 +790,8 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
             continue
         rcfg = cfg if r == 0 else _round_config(cfg)
         summary = _fit(rcfg, rdir, roots, resume is not None and (rdir / "last.pt").is_file(), init=init,
-                       final=r == rounds, run_cfg=cfg if r == rounds else None)
+                       final=r == rounds, run_cfg=cfg if r == rounds else None,
+                       replay=cfg.dagger.replay if r > 0 else 1.0)
         init = rdir / "best.pt"
     summary["dagger"] = {"rounds": rounds, "datasets": [str(p) for p in roots]}
     if main:
@@ -801,10 +824,11 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
 
 
 def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: Path | None = None,
-         final: bool = True, run_cfg: ImitateConfig | None = None) -> dict:
+         final: bool = True, run_cfg: ImitateConfig | None = None, replay: float = 1.0) -> dict:
     """One training run into ``out`` on the datasets ``roots`` (trained as one); ``init`` warm-starts the
     weights and K-means centres from a checkpoint; ``final`` adds the specialisation report and the
-    closed-loop evaluation."""
+    closed-loop evaluation; ``replay`` < 1 trains each epoch on all of the last root's samples and that share
+    of the others' (:func:`epoch_train_indices`)."""
     device = _device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -856,6 +880,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                               "or collect again with counterfactual)")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
+    new_start = int(dataset._starts[-2]) if isinstance(dataset, ConcatExpertDataset) else 0
+    epoch_size = len(epoch_train_indices(train_idx, new_start, replay, cfg.seed, 0))
     if cfg.in_memory:
         dataset.load_into_memory()
 
@@ -895,7 +921,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
                                                     else None, find_unused_parameters=True)
 
-    batches_per_epoch = len(epoch_batches(len(train_idx), cfg.batch_size, cfg.seed, 0))
+    batches_per_epoch = len(epoch_batches(epoch_size, cfg.batch_size, cfg.seed, 0))
     total_epochs = cfg.epochs + cfg.stage2.epochs
     planned = total_epochs * batches_per_epoch
     total_steps = min(planned, cfg.max_steps) if cfg.max_steps else planned
@@ -946,11 +972,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             if stage_of(epoch) != stage:
                 stage = stage_of(epoch)
                 opt, sched = optimizer_for(stage)
-            batches = epoch_batches(len(train_idx), cfg.batch_size, cfg.seed, epoch)
+            epoch_idx = epoch_train_indices(train_idx, new_start, replay, cfg.seed, epoch)
+            batches = epoch_batches(len(epoch_idx), cfg.batch_size, cfg.seed, epoch)
             first = max(0, step - epoch * batches_per_epoch)  # > 0 when resuming inside an epoch
             todo = batches[first:first + total_steps - step]
             rank_slice = slice(ddp.rank * local_bs, (ddp.rank + 1) * local_bs) if ddp.world > 1 else slice(None)
-            loader = batch_loader(dataset, [train_idx[b[rank_slice]] for b in todo], cfg.num_workers)
+            loader = batch_loader(dataset, [epoch_idx[b[rank_slice]] for b in todo], cfg.num_workers)
             for b, cpu_batch in zip(todo, loader):
                 batch = to_device(cpu_batch, device)
                 lam = lambda_router(step, cfg.loss.lambda_router, cfg.loss.router_anneal_steps)
@@ -997,6 +1024,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         log.close()
 
     summary = {"out": str(out), "steps": step, "epochs": epoch, "train_samples": len(train_idx),
+               "epoch_samples": epoch_size,
                "val_samples": len(val_idx), "best_val_ade": best_ade,
                "precision": precision,
                "wall_s": time.perf_counter() - t_start,

@@ -12,7 +12,7 @@ from d2p_rl.envs import POLICIES, V2XParallelEnv
 from d2p_rl.imitation.collect import CollectConfig, DriverMix, collect, episode_spec
 from d2p_rl.imitation.dataset import ROUTE_BLOCK, ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.policy import PlannerPolicy
-from d2p_rl.imitation.train import ImitateConfig, imitate
+from d2p_rl.imitation.train import ImitateConfig, epoch_train_indices, imitate
 
 
 @pytest.fixture()
@@ -139,10 +139,31 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     assert (tmp_path / "round_0" / "best.pt").stat().st_mtime_ns == mtime
     assert (tmp_path / "best.pt").is_file() and again["train_samples"] == summary["train_samples"]
     # --data given and RUN does not exist yet: the run creates it
+    # (with dagger.replay: each epoch of the round trains on all new samples and half of the earlier ones)
     fresh = tmp_path / "new" / "run"
-    imitate(merge_config(ImitateConfig, {**base, "dagger": {"rounds": 1, "episodes": 1, "epochs": 1}}),
-            out=fresh, data=tmp_path / "data")
+    half = imitate(merge_config(ImitateConfig, {**base, "dagger": {"rounds": 1, "episodes": 1, "epochs": 1,
+                                                                   "replay": 0.5}}),
+                   out=fresh, data=tmp_path / "data")
     assert (fresh / "config.yaml").is_file() and (fresh / "round_0" / "best.pt").is_file()
+    r0 = json.loads((fresh / "round_0" / "summary.json").read_text())
+    n_new = half["train_samples"] - r0["train_samples"]
+    assert r0["epoch_samples"] == r0["train_samples"]  # the behaviour-cloning stage trains on everything
+    assert half["epoch_samples"] == n_new + round(0.5 * r0["train_samples"])
+    assert half["steps"] == half["epoch_samples"] // 8  # one epoch of full batches of 8
+
+
+def test_replay_keeps_every_new_sample_and_draws_the_old_per_epoch():
+    train = np.array([0, 2, 3, 5, 7, 8, 11, 12, 13, 20, 21, 22])  # the newest dataset starts at index 11
+    assert epoch_train_indices(train, 11, 1.0, 0, 0) is train
+    e0, e1 = (epoch_train_indices(train, 11, 0.5, 0, e) for e in (0, 1))
+    for e in (e0, e1):
+        assert set(e) >= {11, 12, 13, 20, 21, 22} and len(e) == 6 + 3  # round(0.5 * 6) old ones
+        assert set(e) <= set(train) and len(set(e)) == len(e) and np.all(np.diff(e) > 0)
+    assert not np.array_equal(e0, e1) or not np.array_equal(e0, epoch_train_indices(train, 11, 0.5, 0, 2))
+    np.testing.assert_array_equal(e0, epoch_train_indices(train, 11, 0.5, 0, 0))  # seeded: resume-safe
+    assert len(epoch_train_indices(train, 11, 0.0, 0, 0)) == 6
+    with pytest.raises(ValueError, match="dagger.replay"):
+        merge_config(ImitateConfig, {"dagger": {"replay": 1.5}})
 
 
 def test_dagger_data_is_drawn_as_its_driver_was_trained(driver, tmp_path):

@@ -204,8 +204,8 @@ class DaggerConfig:
     epochs: int = 2  # training epochs per round, over the union of the datasets
     # share of the earlier datasets' training samples each epoch of a round trains on, beside all of the newest
     # round's (a fresh seeded draw per epoch, the same on every DDP rank and after --resume). 1 = classic DAgger
-    # aggregation (every sample every epoch); 0.25 cuts a round's steps 2-3x: by then the expert data has been
-    # seen 4-6 times, the new states of the planner's own mistakes not at all
+    # aggregation (every sample every epoch). 0.25 cut the default recipe's two rounds from 3,496 to 1,520 steps
+    # (28.6 min from nothing) but drove 7.7 / 6.6 DS worse on `occlusion` at seeds 0 / 1 (README, session 36)
     replay: float = 1.0
     lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
     ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's

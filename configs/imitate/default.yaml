@@ -39,6 +39,8 @@ eval_workers: 2
 # session 5), 33.9 min on an AVX2-only one (fp32, session 10). A
 # cheaper recipe (3 BC epochs, rounds of 80 episodes trained 1 epoch at lr x 0.5, 28.8 min in session 6)
 # drove worse: held-out full DS 67.03 vs 71.73, paired -4.70 (SE 2.37), crashes 130 vs 75 (README).
+# So did shorter rounds on all the new data and a quarter of the old (dagger.replay=0.25, 28.6 min from nothing):
+# occlusion -7.71 / -6.59 DS at seeds 0 / 1, crashes 50 -> 74 / 31 -> 66 (README, session 36).
 dagger:
   rounds: 2
   episodes: 60

@@ -441,6 +441,11 @@ class ConcatExpertDataset(Dataset):
     def __len__(self) -> int:
         return int(self._starts[-1])
 
+    @property
+    def starts(self) -> np.ndarray:
+        """(n_parts + 1,) index of each part's first sample in the concatenation, then the total length."""
+        return self._starts
+
     def load_into_memory(self) -> ConcatExpertDataset:
         """Every part's frames in one shared in-RAM store (:func:`load_frames`)."""
         parts = [d for d in self.datasets if d.episode_paths]

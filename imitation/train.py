@@ -880,7 +880,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                               "or collect again with counterfactual)")
     train_idx, val_idx = split_by_route(dataset, cfg.val_fraction, cfg.seed)
     train_idx = np.asarray(train_idx)
-    new_start = int(dataset._starts[-2]) if isinstance(dataset, ConcatExpertDataset) else 0
+    new_start = int(dataset.starts[-2]) if isinstance(dataset, ConcatExpertDataset) else 0
     epoch_size = len(epoch_train_indices(train_idx, new_start, replay, cfg.seed, 0))
     if cfg.in_memory:
         dataset.load_into_memory()

@@ -266,6 +266,12 @@ class ImitateConfig:
     # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
     # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)
     ema: float = 0.0
+    # validation also plans every sample whose input shows a road user of this kind (ego raster, or the RSU raster
+    # of a valid message) with all of that kind erased from both rasters, and reports how far the plan moves:
+    # val/response/<kind> (the ego raster shows one) and val/response/<kind>_rsu_only [m], as `d2p-rl probe` does
+    # in closed loop. A planner that never learns to brake for pedestrians shows it here after the first epoch
+    # (README, session 37: decided by the weight init). "" = off
+    val_response: str = "vrus"
     device: str = "auto"  # "auto", "cpu" or "cuda"
     threads: int = 0  # torch intra-op threads (0 = torch's default)
     log_every: int = 10  # [steps] metrics rows
@@ -291,6 +297,7 @@ class ImitateConfig:
         check_range("speed_dropout", self.speed_dropout, 0.0, 1.0)
         check_range("counterfactual_rate", self.counterfactual_rate, 0.0, 1.0)
         check_range("ema", self.ema, 0.0, 0.9999)
+        check_choice("val_response", self.val_response, ["", "vrus", "vehicles"])
         check_range("log_every", self.log_every, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
 
@@ -604,19 +611,47 @@ def combine_weights(factors: Sequence[torch.Tensor], how: str = "product") -> to
 
 
 @torch.no_grad()
+def plan_response(planner: nn.Module, obs: Mapping[str, torch.Tensor], plan: torch.Tensor,
+                  kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """How far ``planner``'s plan ``plan`` (B, T_f, 2) for ``obs`` moves when every road user of ``kind`` is
+    erased from both rasters (:func:`~d2p_rl.imitation.augment.erase_kind`), on the samples whose input shows one:
+    the ego raster, or the RSU raster of a message that is valid (the planner reads no other).
+
+    Returns the plan change (n,) [m] (mean L2 over the waypoints, as ``d2p-rl probe`` measures in closed loop) and
+    (n,) bool whether the ego raster itself shows one (else only the RSU's does). Imitation can fit the expert
+    closely while its plans ignore pedestrians entirely (README, sessions 30 and 36); this makes that visible.
+    """
+    ego = shows_kind(obs["bev"], S.EGO_CHANNELS, kind)  # (B,)
+    shown = ego | (shows_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind) & rsu_link(obs)[0])  # (B,)
+    if not shown.any():
+        return plan.new_zeros(0), ego[:0]
+    sub = {k: v[shown] for k, v in obs.items()}  # the samples that show one, (n, ...)
+    everything = torch.ones(int(shown.sum()), dtype=torch.bool, device=shown.device)
+    sub["bev"] = erase_kind(sub["bev"], S.EGO_CHANNELS, kind, everything)  # (n, T, C, H, W)
+    sub["rsu_bev"] = erase_kind(sub["rsu_bev"], S.RSU_CHANNELS, kind, everything)  # (n, T, C', H', W')
+    gone = planner(sub).waypoints  # (n, T_f, 2)
+    return (plan[shown] - gone).norm(dim=-1).mean(-1), ego[shown]
+
+
+@torch.no_grad()
 def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], batch_size: int,
              device: torch.device, max_batches: int = 0, n_experts: int = 6,
              centres: torch.Tensor | None = None, scale: torch.Tensor | None = None,
-             critical_threshold: float | None = None, keyframe_speed: float | None = None) -> dict[str, Any]:
+             critical_threshold: float | None = None, keyframe_speed: float | None = None,
+             response_kind: str = "") -> dict[str, Any]:
     """ADE / FDE [m] overall and per scenario, router statistics and the maneuver x expert counts; with
     ``critical_threshold`` (data collected with a contrast policy) also the ADE of the RSU-critical samples
     (``contrast_gap >= critical_threshold``, RSU message valid), ``val/ade/rsu_critical``; with
     ``keyframe_speed`` the ADE of the keyframes (:func:`~d2p_rl.imitation.losses.keyframes`) that start from
     standstill and that come to a stop, ``val/ade/keyframe_start`` / ``val/ade/keyframe_stop``; for a planner
     with the road-occupancy head, its recall and precision per channel on the samples whose RSU message is
-    valid, ``val/road_aux/<channel>_recall`` / ``_precision``."""
+    valid, ``val/road_aux/<channel>_recall`` / ``_precision``; with ``response_kind`` (``vrus`` or ``vehicles``)
+    how far the plan moves (mean L2 over the waypoints [m]) when every road user of that kind is erased from both
+    rasters (:func:`plan_response`), over the samples whose ego raster shows one, ``val/response/<kind>``, and
+    those where only the RSU raster of a valid message does, ``val/response/<kind>_rsu_only``."""
     planner.eval()
     ade_all, fde_all, scen_all, crit_all, key_all, min_ade_all, mode_all = [], [], [], [], [], [], []
+    resp_all: list[tuple[torch.Tensor, torch.Tensor]] = []  # (plan change (n,), ego raster shows it (n,))
     idx_by_tok: dict[str, list[torch.Tensor]] = {}
     logit_by_tok: dict[str, list[torch.Tensor]] = {}
     labels_all = []
@@ -626,9 +661,12 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         batches = batches[:max_batches]
     for b in batches:
         batch = to_device(dataset.batch(b), device)
-        out = planner({k: batch[k] for k in S.VEHICLE_OBS_KEYS})
+        obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
+        out = planner(obs)
         ade, fde = ade_fde(out.waypoints, batch["waypoints"], batch["waypoints_valid"])
         full = batch["waypoints_valid"].all(-1)
+        if response_kind:
+            resp_all.append(tuple(t.cpu() for t in plan_response(planner, obs, out.waypoints, response_kind)))
         ade_all.append(ade.cpu())
         fde_all.append(torch.where(full, fde, torch.full_like(fde, float("nan"))).cpu())
         scen_all.append(batch["scenario"].cpu())
@@ -676,6 +714,13 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
             result[f"val/keyframe_{kind}_samples"] = int(key[:, j].sum())
             if key[:, j].any():
                 result[f"val/ade/keyframe_{kind}"] = float(ade[key[:, j]].mean())
+    if response_kind:
+        change = torch.cat([c for c, _ in resp_all])
+        ego = torch.cat([e for _, e in resp_all])
+        for name, m in ((response_kind, ego), (f"{response_kind}_rsu_only", ~ego)):
+            result[f"val/response/{name}_samples"] = int(m.sum())
+            if m.any():
+                result[f"val/response/{name}"] = float(change[m].mean())
     if occ_counts is not None:  # recall / precision of the occupied cells at probability 0.5, per channel
         for j, ch in enumerate(planner.cfg.road_aux.channels):
             tp, pred, actual = (float(c) for c in occ_counts[:, j])
@@ -1046,9 +1091,13 @@ def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, c
     if not val_idx or not ddp.main:
         return {}
     res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
-                   centres.to(device), scale.to(device), critical_threshold, cfg.loss.keyframe_speed)
+                   centres.to(device), scale.to(device), critical_threshold, cfg.loss.keyframe_speed,
+                   cfg.val_response)
     log.log(step, {k: v for k, v in res.items() if k != "activation"})
-    tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m")
+    kind = cfg.val_response
+    response = "".join(f", {name} response {res[f'val/response/{name}']:.3f} m"
+                       for name in (kind, f"{kind}_rsu_only") if f"val/response/{name}" in res)
+    tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m{response}")
     return {**res, "step": step}
 
 

@@ -13,6 +13,7 @@ import torch.multiprocessing as tmp
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
+from d2p_rl.imitation.augment import shows_kind
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters, keyframes, starts
 from d2p_rl.imitation.policy import planner_from_checkpoint
@@ -22,6 +23,7 @@ from d2p_rl.imitation.train import (
     batch_loader,
     combine_weights,
     imitate,
+    plan_response,
     resolve_precision,
     scenario_weight_table,
     validate,
@@ -288,6 +290,64 @@ def test_validation_reports_the_ade_of_the_rsu_critical_samples(data):
     assert 0 < int(crit.sum()) < len(idx) and res["val/rsu_critical_samples"] == int(crit.sum())
     assert res["val/ade/rsu_critical"] == pytest.approx(float(ade[crit].mean()), rel=1e-5)
     assert "val/ade/rsu_critical" not in validate(planner, ds, idx, 16, torch.device("cpu"))  # no contrast data
+
+
+def _pedestrian_batch(ds: ExpertDataset, n: int) -> dict[str, torch.Tensor]:
+    """n samples without pedestrians, then a pedestrian painted (every frame) into the ego raster of the first
+    quarter, into the RSU raster only of the second (message valid), of the third with the message invalid."""
+    batch = collate([ds[i] for i in range(n)])
+    obs = {k: batch[k].clone() for k in S.VEHICLE_OBS_KEYS}
+    e, r = S.EGO_CHANNELS.index("vrus"), S.RSU_CHANNELS.index("vrus")
+    obs["bev"][:, :, e] = 0
+    obs["rsu_bev"][:, :, r] = 0
+    q = n // 4
+    obs["bev"][:q, :, e, 20:40, 20:40] = 255  # a crowd: big enough to reach an untrained planner
+    obs["rsu_bev"][q:3 * q, :, r, 20:40, 20:40] = 255
+    obs["rsu_valid"][q:2 * q] = 1
+    obs["rsu_valid"][2 * q:3 * q] = 0
+    return obs
+
+
+def test_plan_response_measures_the_plan_change_on_the_samples_that_show_the_kind(data):
+    ds = ExpertDataset(data, min_future=10)
+    obs = _pedestrian_batch(ds, 16)
+    torch.manual_seed(0)
+    d2p = build_planner(load_planner_config("tiny")).eval()
+    change, ego = plan_response(d2p, obs, d2p(obs).waypoints, "vrus")
+    # the ego quarter and the valid-RSU quarter; a pedestrian in an invalid message is not in the input
+    assert ego.tolist() == [True] * 4 + [False] * 4
+    assert change.shape == (8,) and bool((change > 0).all())  # both reach an untrained D2P planner
+    erased = {**obs, "bev": obs["bev"].clone(), "rsu_bev": obs["rsu_bev"].clone()}
+    erased["bev"][:, :, S.EGO_CHANNELS.index("vrus")] = 0
+    erased["bev"][:, :, S.EGO_CHANNELS.index("vx")][obs["bev"][:, :, S.EGO_CHANNELS.index("vrus")] > 0] = 128
+    erased["bev"][:, :, S.EGO_CHANNELS.index("vy")][obs["bev"][:, :, S.EGO_CHANNELS.index("vrus")] > 0] = 128
+    erased["rsu_bev"][:, :, S.RSU_CHANNELS.index("vrus")] = 0
+    rsu_px = obs["rsu_bev"][:, :, S.RSU_CHANNELS.index("vrus")] > 0
+    erased["rsu_bev"][:, :, S.RSU_CHANNELS.index("vx")][rsu_px] = 128
+    erased["rsu_bev"][:, :, S.RSU_CHANNELS.index("vy")][rsu_px] = 128
+    reference = (d2p(obs).waypoints - d2p(erased).waypoints).norm(dim=-1).mean(-1)[:8]  # (8,) by hand
+    torch.testing.assert_close(change, reference, rtol=1e-5, atol=1e-6)
+    single = build_planner(load_planner_config("tiny", "single")).eval()
+    change, ego = plan_response(single, obs, single(obs).waypoints, "vrus")
+    assert bool((change[:4] > 0).all()) and bool((change[4:] == 0).all())  # it never reads the RSU raster
+    none = {**obs, "bev": erased["bev"], "rsu_bev": erased["rsu_bev"]}
+    assert plan_response(d2p, none, d2p(none).waypoints, "vrus")[0].numel() == 0
+
+
+def test_validation_reports_the_response_to_pedestrians(data):
+    ds = ExpertDataset(data, min_future=10)
+    idx = list(range(len(ds)))
+    planner = build_planner(load_planner_config("tiny")).eval()
+    res = validate(planner, ds, idx, 16, torch.device("cpu"), response_kind="vrus")
+    batch = collate([ds[i] for i in idx])
+    ego = shows_kind(batch["bev"], S.EGO_CHANNELS, "vrus")
+    rsu = shows_kind(batch["rsu_bev"], S.RSU_CHANNELS, "vrus") & (batch["rsu_valid"].reshape(-1) > 0.5)
+    assert res["val/response/vrus_samples"] == int(ego.sum()) > 0  # the smoke data has pedestrians ahead
+    assert res["val/response/vrus_rsu_only_samples"] == int((rsu & ~ego).sum())
+    assert res["val/response/vrus"] > 0.0
+    assert not any(k.startswith("val/response") for k in validate(planner, ds, idx, 16, torch.device("cpu")))
+    with pytest.raises(ConfigError, match=r"val_response.*allowed"):
+        merge_config(ImitateConfig, overrides=["val_response=pedestrians"])
 
 
 def _motion(start_speed: float, end_speed: float) -> torch.Tensor:

@@ -269,7 +269,7 @@ class ImitateConfig:
     # validation also plans every sample whose input shows a road user of this kind (ego raster, or the RSU raster
     # of a valid message) with all of that kind erased from both rasters, and reports how far the plan moves:
     # val/response/<kind> (the ego raster shows one) and val/response/<kind>_rsu_only [m], as `d2p-rl probe` does
-    # in closed loop. A planner that never learns to brake for pedestrians shows it here after the first epoch
+    # in closed loop. A planner that never learns to brake for pedestrians shows it here within the first epochs
     # (README, session 37: decided by the weight init). "" = off
     val_response: str = "vrus"
     device: str = "auto"  # "auto", "cpu" or "cuda"

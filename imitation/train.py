@@ -1094,9 +1094,8 @@ def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, c
                    centres.to(device), scale.to(device), critical_threshold, cfg.loss.keyframe_speed,
                    cfg.val_response)
     log.log(step, {k: v for k, v in res.items() if k != "activation"})
-    kind = cfg.val_response
-    response = "".join(f", {name} response {res[f'val/response/{name}']:.3f} m"
-                       for name in (kind, f"{kind}_rsu_only") if f"val/response/{name}" in res)
+    response = "".join(f", {k.removeprefix('val/response/')} response {v:.3f} m" for k, v in res.items()
+                       if k.startswith("val/response/") and not k.endswith("_samples"))
     tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m{response}")
     return {**res, "step": step}
 

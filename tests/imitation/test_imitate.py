@@ -13,6 +13,7 @@ import torch.multiprocessing as tmp
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
+from d2p_rl.envs.raster import VELOCITY_ZERO
 from d2p_rl.imitation.augment import shows_kind
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.losses import ade_fde, fit_maneuver_clusters, keyframes, starts
@@ -317,14 +318,14 @@ def test_plan_response_measures_the_plan_change_on_the_samples_that_show_the_kin
     # the ego quarter and the valid-RSU quarter; a pedestrian in an invalid message is not in the input
     assert ego.tolist() == [True] * 4 + [False] * 4
     assert change.shape == (8,) and bool((change > 0).all())  # both reach an untrained D2P planner
-    erased = {**obs, "bev": obs["bev"].clone(), "rsu_bev": obs["rsu_bev"].clone()}
-    erased["bev"][:, :, S.EGO_CHANNELS.index("vrus")] = 0
-    erased["bev"][:, :, S.EGO_CHANNELS.index("vx")][obs["bev"][:, :, S.EGO_CHANNELS.index("vrus")] > 0] = 128
-    erased["bev"][:, :, S.EGO_CHANNELS.index("vy")][obs["bev"][:, :, S.EGO_CHANNELS.index("vrus")] > 0] = 128
-    erased["rsu_bev"][:, :, S.RSU_CHANNELS.index("vrus")] = 0
-    rsu_px = obs["rsu_bev"][:, :, S.RSU_CHANNELS.index("vrus")] > 0
-    erased["rsu_bev"][:, :, S.RSU_CHANNELS.index("vx")][rsu_px] = 128
-    erased["rsu_bev"][:, :, S.RSU_CHANNELS.index("vy")][rsu_px] = 128
+    erased = dict(obs)
+    for key, channels in (("bev", S.EGO_CHANNELS), ("rsu_bev", S.RSU_CHANNELS)):  # erased by hand
+        raster = obs[key].clone()
+        drawn = raster[:, :, channels.index("vrus")] > 0  # (B, T, H, W)
+        raster[:, :, channels.index("vrus")] = 0
+        for c in ("vx", "vy"):
+            raster[:, :, channels.index(c)][drawn] = VELOCITY_ZERO
+        erased[key] = raster
     reference = (d2p(obs).waypoints - d2p(erased).waypoints).norm(dim=-1).mean(-1)[:8]  # (8,) by hand
     torch.testing.assert_close(change, reference, rtol=1e-5, atol=1e-6)
     single = build_planner(load_planner_config("tiny", "single")).eval()

@@ -143,6 +143,10 @@ class LossConfig:
     # tokens, over the samples whose RSU message is valid (after rsu_dropout), occupied and free cells weighing
     # half each per channel (losses.occupancy_bce); unused without the head
     road_aux_weight: float = 1.0
+    # weight of the auxiliary ego-occupancy loss of a model with the head (model.ego_aux, `model=[default,
+    # d2p_late,ego_aux]`): the same class-balanced cross-entropy, of which ego-grid cells hold the objects of the
+    # ego stream's input (newest frame), read out of the ego tokens, over every sample; unused without the head
+    ego_aux_weight: float = 1.0
     lambda_router: float = 0.03  # lambda_0 of the annealed router supervision (the paper's 0.03)
     router_anneal_steps: int = 600  # T_anneal [optimiser steps]; 0 = no router supervision
     lambda_moe: float = 0.01  # weight of the Switch load-balance loss
@@ -166,6 +170,7 @@ class LossConfig:
         check_range("loss.keyframe_speed_change", self.keyframe_speed_change, 0.0)
         check_range("loss.mode_weight", self.mode_weight, 0.0)
         check_range("loss.road_aux_weight", self.road_aux_weight, 0.0)
+        check_range("loss.ego_aux_weight", self.ego_aux_weight, 0.0)
         check_choice("loss.weight_combine", self.weight_combine, ["product", "max"])
         check_choice("loss.label_without_rsu", self.label_without_rsu, ["expert", "contrast"])
         if self.weight_combine == "max":  # a weight < 1 would be lifted back to 1 by any unmarked term
@@ -594,6 +599,12 @@ class Objective(nn.Module):
             aux = occupancy_bce(out.road_occupancy, occ_target, valid)
             loss = loss + cfg.road_aux_weight * aux
             parts["train/road_aux"] = aux.detach()
+        if out.ego_occupancy is not None and cfg.ego_aux_weight > 0:
+            occ_target = self.planner.ego_aux_label(obs)  # (B, n, h, w) of the input as augmented
+            every = torch.ones(occ_target.shape[0], dtype=torch.bool, device=occ_target.device)
+            aux = occupancy_bce(out.ego_occupancy, occ_target, every)
+            loss = loss + cfg.ego_aux_weight * aux
+            parts["train/ego_aux"] = aux.detach()
         if shadowed is not None:
             parts["augment/shadowed"] = shadowed  # share of the batch's samples that got a shadow
         if erased is not None:
@@ -645,7 +656,8 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
     ``keyframe_speed`` the ADE of the keyframes (:func:`~d2p_rl.imitation.losses.keyframes`) that start from
     standstill and that come to a stop, ``val/ade/keyframe_start`` / ``val/ade/keyframe_stop``; for a planner
     with the road-occupancy head, its recall and precision per channel on the samples whose RSU message is
-    valid, ``val/road_aux/<channel>_recall`` / ``_precision``; with ``response_kind`` (``vrus`` or ``vehicles``)
+    valid, ``val/road_aux/<channel>_recall`` / ``_precision``, and for one with the ego-occupancy head the same on
+    every sample, ``val/ego_aux/<channel>_recall`` / ``_precision``; with ``response_kind`` (``vrus`` or ``vehicles``)
     how far the plan moves (mean L2 over the waypoints [m]) when every road user of that kind is erased from both
     rasters (:func:`plan_response`), over the samples whose ego raster shows one, ``val/response/<kind>``, and
     those where only the RSU raster of a valid message does, ``val/response/<kind>_rsu_only``."""
@@ -655,7 +667,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
     idx_by_tok: dict[str, list[torch.Tensor]] = {}
     logit_by_tok: dict[str, list[torch.Tensor]] = {}
     labels_all = []
-    occ_counts = None  # (3, n): true positives, predicted, actual cells of the road-occupancy head
+    occ_counts: dict[str, torch.Tensor] = {}  # head -> (3, n): true positives, predicted, actual cells
     batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
     if max_batches:
         batches = batches[:max_batches]
@@ -687,9 +699,15 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
             logit_by_tok.setdefault(name, []).append(out.router_logits[name].cpu())
         if centres is not None:
             labels_all.append(cluster_labels(batch["curvature"], centres, scale, soft=False).cpu())
+        heads = []
         if out.road_occupancy is not None:
-            counts = occupancy_counts(out.road_occupancy, *planner.road_aux.label(batch))
-            occ_counts = counts.cpu() if occ_counts is None else occ_counts + counts.cpu()
+            heads.append(("road_aux", out.road_occupancy, *planner.road_aux.label(batch)))
+        if out.ego_occupancy is not None:
+            target = planner.ego_aux_label(obs)
+            heads.append(("ego_aux", out.ego_occupancy, target, target.new_ones(target.shape[0], dtype=torch.bool)))
+        for name, logits_, target, valid in heads:
+            counts = occupancy_counts(logits_, target, valid).cpu()
+            occ_counts[name] = counts if name not in occ_counts else occ_counts[name] + counts
     planner.train()
     ade, fde, scen = torch.cat(ade_all), torch.cat(fde_all), torch.cat(scen_all)
     names = dataset.scenario_names
@@ -721,11 +739,11 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
             result[f"val/response/{name}_samples"] = int(m.sum())
             if m.any():
                 result[f"val/response/{name}"] = float(change[m].mean())
-    if occ_counts is not None:  # recall / precision of the occupied cells at probability 0.5, per channel
-        for j, ch in enumerate(planner.cfg.road_aux.channels):
-            tp, pred, actual = (float(c) for c in occ_counts[:, j])
-            result[f"val/road_aux/{ch}_recall"] = tp / actual if actual else float("nan")
-            result[f"val/road_aux/{ch}_precision"] = tp / pred if pred else float("nan")
+    for name, counts in occ_counts.items():  # recall / precision of the occupied cells at probability 0.5
+        for j, ch in enumerate(getattr(planner.cfg, name).channels):
+            tp, pred, actual = (float(c) for c in counts[:, j])
+            result[f"val/{name}/{ch}_recall"] = tp / actual if actual else float("nan")
+            result[f"val/{name}/{ch}_precision"] = tp / pred if pred else float("nan")
     idx = {k: torch.cat(v) for k, v in idx_by_tok.items()}
     logits = {k: torch.cat(v) for k, v in logit_by_tok.items()}
     result.update({k.replace("moe/", "val_moe/"): v for k, v in router_stats(idx, logits).items()})
@@ -1096,7 +1114,9 @@ def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, c
     log.log(step, {k: v for k, v in res.items() if k != "activation"})
     response = "".join(f", {k.removeprefix('val/response/')} response {v:.3f} m" for k, v in res.items()
                        if k.startswith("val/response/") and not k.endswith("_samples"))
-    tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m{response}")
+    heads = "".join(f", {k.removeprefix('val/')} {v:.2f}" for k, v in res.items()
+                    if k.startswith(("val/road_aux/", "val/ego_aux/")))  # the occupancy heads' recall / precision
+    tqdm.write(f"step {step}: val ADE {res['val/ade']:.3f} m, FDE {res['val/fde']:.3f} m{response}{heads}")
     return {**res, "step": step}
 
 

@@ -33,7 +33,7 @@ MOTION_VARIANTS = ("3d", "2plus1d")
 POSITION_KINDS = ("learned", "rotary")
 WARP_MODES = ("bilinear", "nearest")
 ROAD_TOKEN_FUSIONS = ("planning", "planning_late")  # the fusions whose context holds road tokens
-OBJECT_CHANNELS = ("vehicles", "vrus")  # RSU raster layers the road-occupancy head may predict
+OBJECT_CHANNELS = ("vehicles", "vrus")  # object layers (in both rasters) the occupancy heads may predict
 
 
 def _choice(owner: str, name: str, value: str, allowed: Sequence[str]) -> None:
@@ -249,6 +249,14 @@ class LateFusionConfig:
             )
 
 
+def _object_channels(owner: str, channels: Sequence[str]) -> None:
+    """An occupancy head's ``channels``: each one of OBJECT_CHANNELS, none twice."""
+    for ch in channels:
+        _choice(owner, "channels", ch, OBJECT_CHANNELS)
+    if len(set(channels)) != len(channels):
+        raise ValueError(f"{owner}.channels = {list(channels)!r} names a channel twice")
+
+
 @dataclass
 class RoadAuxConfig:
     """Auxiliary road-occupancy head (off when ``channels`` is empty): a linear read-out of the road tokens,
@@ -264,10 +272,28 @@ class RoadAuxConfig:
     channels: list[str] = field(default_factory=list)  # RSU object layers, e.g. [vehicles, vrus]
 
     def __post_init__(self) -> None:
-        for ch in self.channels:
-            _choice("RoadAuxConfig", "channels", ch, OBJECT_CHANNELS)
-        if len(set(self.channels)) != len(self.channels):
-            raise ValueError(f"RoadAuxConfig.channels = {list(self.channels)!r} names a channel twice")
+        _object_channels("RoadAuxConfig", self.channels)
+
+
+@dataclass
+class EgoAuxConfig:
+    """Auxiliary ego-occupancy head (off when ``channels`` is empty): a linear read-out of the ego tokens, as
+    the decoder receives them, that predicts which cells of the ego motion grid (6 m cells in the default) hold
+    the objects of ``channels`` in the newest frame of the ego stream's input raster (for ``planning_late`` and
+    ``late`` the raster with the RSU's objects merged in). Trained by ``loss.ego_aux_weight`` (imitation only;
+    the planning path ignores it).
+
+    Why: whether the plan reacts to a pedestrian in the ego raster at all depends on the weight init (README,
+    session 37: 2 of 5 seeds ignore them after behaviour cloning). The tokenizer pools 4 x 4 cells by attention
+    that starts uniform, so a pedestrian reaches the tokens diluted and the plan loss alone may never pull it
+    out. Asking the tokens to say where the objects are gives every init that gradient (an auxiliary BEV
+    perception loss, as TransFuser, Chitta et al. 2022).
+    """
+
+    channels: list[str] = field(default_factory=list)  # ego-raster object layers, e.g. [vrus]
+
+    def __post_init__(self) -> None:
+        _object_channels("EgoAuxConfig", self.channels)
 
 
 @dataclass
@@ -305,6 +331,7 @@ class PlannerConfig:
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     late: LateFusionConfig = field(default_factory=LateFusionConfig)
     road_aux: RoadAuxConfig = field(default_factory=RoadAuxConfig)
+    ego_aux: EgoAuxConfig = field(default_factory=EgoAuxConfig)
     seed: int | None = None
 
     def __post_init__(self) -> None:

@@ -109,7 +109,7 @@ class Stream(nn.Module):
         return y.transpose(1, 2)  # (B, T, C' + n_occ, h, w), a view
 
 
-def _grid_sizes(cfg: PlannerConfig) -> dict[str, tuple[int, int]]:
+def grid_sizes(cfg: PlannerConfig) -> dict[str, tuple[int, int]]:
     """Map sizes of both streams after the encoder and after the MotionNetwork."""
     sizes = {}
     for name, grid, enc, mot in (
@@ -131,7 +131,7 @@ class EgoStream(nn.Module):
 
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
-        sizes = _grid_sizes(cfg)
+        sizes = grid_sizes(cfg)
         self.stream = Stream(
             cfg.ego_encoder, spaces.EGO_CHANNELS, cfg.ego_motion.occupancy, NoPurification(cfg.purify, 0),
             cfg.ego_motion.max_pool,
@@ -162,7 +162,7 @@ class PlanningFusion(nn.Module):
 
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
-        sizes = _grid_sizes(cfg)
+        sizes = grid_sizes(cfg)
         self.ego = EgoStream(cfg)
         self.road_stream = road_stream(cfg)
         self.road_motion = MotionNetwork(cfg.road_motion, self.road_stream.out_channels, cfg.t_hist)
@@ -188,6 +188,11 @@ class PlanningFusion(nn.Module):
     def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         """The road motion features out of what :meth:`encode_road` returned."""
         return road
+
+    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The newest frame of the ego stream's input raster, (B, C, H, W) float (the ego-occupancy head's
+        label, ``d2p_rl.model.ego_aux``); every fusion has this method."""
+        return raster_to_float(obs["bev"][:, -1])
 
     def forward(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures) -> StreamTokens:
         B = obs["bev"].shape[0]
@@ -217,6 +222,10 @@ class NoFusion(nn.Module):
 
     def encode_road(self, rsu_bev: torch.Tensor | None) -> None:
         return None
+
+    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The newest frame of the ego raster, (B, C, H, W) float (see :meth:`PlanningFusion.ego_frame`)."""
+        return raster_to_float(obs["bev"][:, -1])
 
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor | None) -> StreamTokens:
         B = obs["bev"].shape[0]
@@ -257,6 +266,13 @@ class ObjectMerge(nn.Module):
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers as float (B_r, T, n, H, W)."""
         return raster_to_float(rsu_bev.index_select(2, self.rsu_index))
+
+    def newest_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The merged ego raster's newest frame, (B, C, H, W) float, from a batch of observations (one RSU
+        message per vehicle): what the ego stream reads now, merged alone (the ego-occupancy head's label)."""
+        valid, pose = rsu_link(obs)
+        road = self.encode(obs["rsu_bev"][:, -1:])  # (B, 1, n, H_r, W_r)
+        return self(raster_to_float(obs["bev"][:, -1:]), road, valid, pose)[:, 0]  # (B, C, H, W)
 
     def forward(
         self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
@@ -299,6 +315,10 @@ class LateFusion(nn.Module):
     def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         return self.merge.encode(rsu_bev)
 
+    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The merged ego raster's newest frame, (B, C, H, W) float (see :meth:`PlanningFusion.ego_frame`)."""
+        return self.merge.newest_frame(obs)
+
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
@@ -327,6 +347,10 @@ class PlanningLateFusion(PlanningFusion):
     def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         return road[0]
 
+    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The merged ego raster's newest frame, (B, C, H, W) float: the RSU's objects drawn in."""
+        return self.merge.newest_frame(obs)
+
 
 class PerceptionFusion(nn.Module):
     """CoDriving-like perception-stage fusion with fixed (input-independent) learned weights.
@@ -339,7 +363,7 @@ class PerceptionFusion(nn.Module):
 
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
-        sizes = _grid_sizes(cfg)
+        sizes = grid_sizes(cfg)
         self.ego = EgoStream(cfg)
         self.road_stream = road_stream(cfg)
         self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, cfg.warp.mode)
@@ -351,6 +375,11 @@ class PerceptionFusion(nn.Module):
     def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> RSU-frame [features; occupancy] (B_r, T, C', h, w)."""
         return self.road_stream(raster_to_float(rsu_bev))
+
+    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The newest frame of the ego raster, (B, C, H, W) float: the raster the ego stream's encoder reads
+        (the RSU's features join after it)."""
+        return raster_to_float(obs["bev"][:, -1])
 
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]

@@ -22,9 +22,10 @@ import torch
 from torch import nn
 
 from d2p_rl.model.config import ConditionConfig, PlannerConfig
-from d2p_rl.model.decoder import HEADS, ROAD, TARGET
+from d2p_rl.model.decoder import EGO, HEADS, ROAD, TARGET
+from d2p_rl.model.ego_aux import EgoOccupancyHead
 from d2p_rl.model.encoder import BEVEncoder
-from d2p_rl.model.fusion import FUSIONS, RoadFeatures
+from d2p_rl.model.fusion import FUSIONS, RoadFeatures, grid_sizes
 from d2p_rl.model.layers import init_weights
 from d2p_rl.model.moe import MoE
 from d2p_rl.model.motion import MotionNetwork
@@ -47,6 +48,8 @@ class PlannerOutput:
     - token_types: (S_c,) long, ``TARGET`` / ``EGO`` / ``ROAD`` (d2p_rl.model.decoder).
     - road_occupancy: (B, n, h, w) logits of the auxiliary road-occupancy head (``PlannerConfig.road_aux``:
       which ego-grid cells hold the RSU's objects, read out of the road tokens), else None.
+    - ego_occupancy: (B, n, h, w) logits of the auxiliary ego-occupancy head (``PlannerConfig.ego_aux``: which
+      ego-grid cells hold the objects of the ego stream's input, read out of the ego tokens), else None.
     - modes: (B, K, T_f, 2) [m] every candidate plan of a head with ``decoder.n_modes`` K > 1 (``waypoints``
       is the best-scored one), else None; mode_logits: (B, K) their scores, else None.
     """
@@ -61,6 +64,7 @@ class PlannerOutput:
     modes: torch.Tensor | None = None
     mode_logits: torch.Tensor | None = None
     road_occupancy: torch.Tensor | None = None
+    ego_occupancy: torch.Tensor | None = None
 
 
 class ConditionEmbed(nn.Module):
@@ -99,6 +103,10 @@ class Planner(nn.Module):
         if cfg.road_aux.channels:  # PlannerConfig checks that the fusion has road tokens
             self.road_aux = RoadOccupancyHead(cfg.road_aux.channels, cfg.road_tokenizer.n_tokens, d,
                                               self.fusion.ego_size)
+        self.ego_aux = None
+        if cfg.ego_aux.channels:
+            self.ego_aux = EgoOccupancyHead(cfg.ego_aux.channels, cfg.ego_tokenizer.n_tokens, d,
+                                            grid_sizes(cfg)["ego_motion"])
         init_weights(self)
 
     def encode_road(self, rsu_bev: torch.Tensor | None) -> RoadFeatures | None:
@@ -123,6 +131,9 @@ class Planner(nn.Module):
         occupancy = None
         if self.road_aux is not None:
             occupancy = self.road_aux(streams.tokens[:, streams.types == ROAD])  # (B, n, h, w)
+        ego_occupancy = None
+        if self.ego_aux is not None:
+            ego_occupancy = self.ego_aux(streams.tokens[:, streams.types == EGO])  # (B, n, h, w)
         return PlannerOutput(
             waypoints=head.waypoints * self.waypoint_scale,
             router_logits=streams.router_logits,
@@ -134,7 +145,15 @@ class Planner(nn.Module):
             modes=None if head.modes is None else head.modes * self.waypoint_scale,
             mode_logits=head.mode_logits,
             road_occupancy=occupancy,
+            ego_occupancy=ego_occupancy,
         )
+
+    def ego_aux_label(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The ego-occupancy head's target (B, n, h, w) for a batch of observations: the newest frame of the
+        ego stream's input as the fusion builds it (``ego_frame``). Needs ``PlannerConfig.ego_aux``."""
+        if self.ego_aux is None:
+            raise ValueError("ego_aux_label needs a planner with PlannerConfig.ego_aux.channels set")
+        return self.ego_aux.target(self.fusion.ego_frame(obs))
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameters by role; every parameter is in exactly one group.
@@ -144,7 +163,7 @@ class Planner(nn.Module):
         these two. The rest: ``encoder`` (BEV encoders), ``motion`` (MotionNetworks), ``tokenizer``
         (tokenizers without their gates), ``condition`` (target / command / speed embedding), ``fusion``
         (what the fusion strategy adds: RSU age embedding, perception-stage weights), ``aux`` (the
-        road-occupancy head, trained by imitation only; empty without ``road_aux``).
+        occupancy heads, trained by imitation only; empty without ``road_aux`` and ``ego_aux``).
         """
         owners: list[tuple[str, nn.Module]] = [("decoder", self.head), ("condition", self.condition)]
         for m in self.fusion.modules():
@@ -157,8 +176,9 @@ class Planner(nn.Module):
             elif isinstance(m, FlexibleTokenizer):
                 owners.append(("tokenizer", m))
         owners.append(("fusion", self.fusion))
-        if self.road_aux is not None:
-            owners.append(("aux", self.road_aux))
+        for head in (self.road_aux, self.ego_aux):
+            if head is not None:
+                owners.append(("aux", head))
         groups: dict[str, list[nn.Parameter]] = {
             k: [] for k in ("decoder", "router", "encoder", "motion", "tokenizer", "condition", "fusion", "aux")
         }

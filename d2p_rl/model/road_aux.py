@@ -37,31 +37,41 @@ def occupancy_target(rsu_bev: torch.Tensor, pose: torch.Tensor, index: torch.Ten
     return (F.max_pool2d(ego, (H // h, W // w)) > 0).to(frame.dtype).reshape(B, -1, h, w)  # (B, n, h, w)
 
 
-class RoadOccupancyHead(nn.Module):
+class OccupancyReadout(nn.Module):
+    """Tokens (B, k, d) -> occupancy logits (B, n, h, w) over ``size`` (h, w) cells of the ego raster: one linear
+    read-out of all k tokens together, so the tokens themselves must say where the objects are. The base of the
+    road (:class:`RoadOccupancyHead`) and ego (``d2p_rl.model.ego_aux.EgoOccupancyHead``) heads; ``owner`` names
+    the config field in the error of a size that does not divide the ego raster."""
+
+    def __init__(self, n_channels: int, n_tokens: int, d: int, size: tuple[int, int], owner: str) -> None:
+        super().__init__()
+        H, W = spaces.EGO_GRID.height, spaces.EGO_GRID.width
+        if H % size[0] or W % size[1]:
+            raise ValueError(f"{owner}: the {size[0]} x {size[1]} ego motion grid must divide the "
+                             f"{H} x {W} ego raster; pick ego_encoder / ego_motion strides that do")
+        self.size = tuple(size)
+        self.n = n_channels
+        self.readout = nn.Linear(n_tokens * d, self.n * self.size[0] * self.size[1])
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        B, k, d = tokens.shape
+        logits = self.readout(tokens.reshape(B, k * d))  # (B, n*h*w)
+        return logits.reshape(B, self.n, *self.size)  # (B, n, h, w)
+
+
+class RoadOccupancyHead(OccupancyReadout):
     """Road tokens (B, k_r, d) -> occupancy logits (B, n, h, w) of the RSU's objects in the ego grid.
 
     ``channels``: names in ``spaces.RSU_CHANNELS``; ``size``: the (h, w) cells (the ego motion grid).
     """
 
     def __init__(self, channels: Sequence[str], n_tokens: int, d: int, size: tuple[int, int]) -> None:
-        super().__init__()
-        H, W = spaces.EGO_GRID.height, spaces.EGO_GRID.width
-        if H % size[0] or W % size[1]:
-            raise ValueError(f"PlannerConfig.road_aux: the {size[0]} x {size[1]} ego motion grid must divide the "
-                             f"{H} x {W} ego raster; pick ego_encoder / ego_motion strides that do")
-        self.size = tuple(size)
-        self.n = len(channels)
+        super().__init__(len(channels), n_tokens, d, size, "PlannerConfig.road_aux")
         self.register_buffer(
             "index", torch.tensor([spaces.RSU_CHANNELS.index(c) for c in channels], dtype=torch.long),
             persistent=False,
         )
         self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, "nearest")
-        self.readout = nn.Linear(n_tokens * d, self.n * self.size[0] * self.size[1])
-
-    def forward(self, road_tokens: torch.Tensor) -> torch.Tensor:
-        B, k, d = road_tokens.shape
-        logits = self.readout(road_tokens.reshape(B, k * d))  # (B, n*h*w)
-        return logits.reshape(B, self.n, *self.size)  # (B, n, h, w)
 
     def target(self, rsu_bev: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """The head's label for a batch: :func:`occupancy_target` of its RSU layers at its cells."""

@@ -83,6 +83,24 @@ def test_a_planner_with_the_road_occupancy_head_trains_it_and_reports_it(data, t
     assert float(parts["train/road_aux"]) > 0
 
 
+def test_a_planner_with_the_ego_occupancy_head_trains_it_and_reports_it(data, tmp_path):
+    imitate(_cfg(max_steps=3, model=["tiny", "d2p_late", "ego_aux"]), out=tmp_path, data=data)
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    for key in ("train/ego_aux", "val/ego_aux/vrus_recall", "val/ego_aux/vrus_precision"):
+        assert key in header, key
+    assert not any(k.startswith("val/road_aux") for k in header)
+    planner, _ = planner_from_checkpoint(tmp_path / "best.pt")
+    assert planner.ego_aux is not None and planner.cfg.ego_aux.channels == ["vrus"]
+    ds = ExpertDataset(data)
+    batch = collate([ds[i] for i in range(8)])
+    feats = torch.zeros(6, 4), torch.ones(4)
+    off = replace(ImitateConfig().loss, ego_aux_weight=0.0)
+    _, parts, _ = Objective(planner, off, *feats, {"ego": 3, "road": 3})(batch, 0.0)
+    assert "train/ego_aux" not in parts  # weight 0: the head is not trained
+    _, parts, _ = Objective(planner, ImitateConfig().loss, *feats, {"ego": 3, "road": 3})(batch, 0.0)
+    assert float(parts["train/ego_aux"]) > 0
+
+
 def test_loss_decreases_when_overfitting_a_fixed_batch(data):
     torch.manual_seed(0)
     ds = ExpertDataset(data, min_future=10)

@@ -1,6 +1,6 @@
 # The single-agent baseline (no road stream), trained exactly like configs/imitate/default.yaml
 # (rsu_dropout has nothing to drop there).
-model: [default, single]
+model: [default, single, ego_aux]  # the ego-occupancy head too, as default.yaml
 data: default
 epochs: 4
 batch_size: 64

@@ -269,7 +269,8 @@ class ObjectMerge(nn.Module):
 
     def newest_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """The merged ego raster's newest frame, (B, C, H, W) float, from a batch of observations (one RSU
-        message per vehicle): what the ego stream reads now, merged alone (the ego-occupancy head's label)."""
+        message per vehicle): what the ego stream reads now, with only that frame merged (the ego-occupancy
+        head's label)."""
         valid, pose = rsu_link(obs)
         road = self.encode(obs["rsu_bev"][:, -1:])  # (B, 1, n, H_r, W_r)
         return self(raster_to_float(obs["bev"][:, -1:]), road, valid, pose)[:, 0]  # (B, C, H, W)

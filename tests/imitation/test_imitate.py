@@ -592,7 +592,8 @@ def test_bad_config_values_are_named():
 def test_single_baseline_is_trained_exactly_like_the_default():
     """configs/imitate/single.yaml repeats default.yaml (the loader has no inheritance): only the model differs."""
     default, single = (to_dict(load_config(ImitateConfig, "imitate", name)) for name in ("default", "single"))
-    assert single.pop("model") == ["default", "single"] and default.pop("model") == ["default", "d2p_late"]
+    assert single.pop("model") == ["default", "single", "ego_aux"]
+    assert default.pop("model") == ["default", "d2p_late", "ego_aux"]
     assert single == default
 
 

@@ -7,8 +7,8 @@
 # variant whose plans follow a pedestrian only the RSU shows (`d2p-rl probe`), +5.33 / +11.19 DS over `single` on
 # `occlusion` at seeds 0 / 1 (README, session 35); `model=[default]` is the paper's D2P.
 # With the auxiliary ego-occupancy head (configs/model/ego_aux.yaml): the ego tokens must also say where the
-# pedestrians are, so no init leaves the planner blind to them (README, session 38: seed 2 from 61.69 to 76.40 on
-# `occlusion`, seed 0 80.72 -> 77.92; `single` gets the same head).
+# pedestrians are, so neither init tried (seeds 0, 2) leaves the planner blind to them (README, session 38:
+# seed 2 from 61.69 to 76.40 on `occlusion`, seed 0 80.72 -> 77.92; `single` gets the same head).
 model: [default, d2p_late, ego_aux]
 data: default
 epochs: 4

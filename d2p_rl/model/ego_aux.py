@@ -38,11 +38,7 @@ class EgoOccupancyHead(OccupancyReadout):
     """
 
     def __init__(self, channels: Sequence[str], n_tokens: int, d: int, size: tuple[int, int]) -> None:
-        super().__init__(len(channels), n_tokens, d, size, "PlannerConfig.ego_aux")
-        self.register_buffer(
-            "index", torch.tensor([spaces.EGO_CHANNELS.index(c) for c in channels], dtype=torch.long),
-            persistent=False,
-        )
+        super().__init__(channels, spaces.EGO_CHANNELS, n_tokens, d, size, "PlannerConfig.ego_aux")
 
     def target(self, frame: torch.Tensor) -> torch.Tensor:
         """The head's label for a batch: :func:`ego_occupancy_target` of the newest input frame (B, C, H, W)."""

@@ -40,17 +40,23 @@ def occupancy_target(rsu_bev: torch.Tensor, pose: torch.Tensor, index: torch.Ten
 class OccupancyReadout(nn.Module):
     """Tokens (B, k, d) -> occupancy logits (B, n, h, w) over ``size`` (h, w) cells of the ego raster: one linear
     read-out of all k tokens together, so the tokens themselves must say where the objects are. The base of the
-    road (:class:`RoadOccupancyHead`) and ego (``d2p_rl.model.ego_aux.EgoOccupancyHead``) heads; ``owner`` names
-    the config field in the error of a size that does not divide the ego raster."""
+    road (:class:`RoadOccupancyHead`) and ego (``d2p_rl.model.ego_aux.EgoOccupancyHead``) heads: ``channels`` are
+    names in ``channel_names`` (the raster the head's target is built from), kept as the ``index`` buffer;
+    ``owner`` names the config field in the error of a size that does not divide the ego raster."""
 
-    def __init__(self, n_channels: int, n_tokens: int, d: int, size: tuple[int, int], owner: str) -> None:
+    def __init__(self, channels: Sequence[str], channel_names: Sequence[str], n_tokens: int, d: int,
+                 size: tuple[int, int], owner: str) -> None:
         super().__init__()
         H, W = spaces.EGO_GRID.height, spaces.EGO_GRID.width
         if H % size[0] or W % size[1]:
             raise ValueError(f"{owner}: the {size[0]} x {size[1]} ego motion grid must divide the "
                              f"{H} x {W} ego raster; pick ego_encoder / ego_motion strides that do")
         self.size = tuple(size)
-        self.n = n_channels
+        self.n = len(channels)
+        self.register_buffer(
+            "index", torch.tensor([list(channel_names).index(c) for c in channels], dtype=torch.long),
+            persistent=False,
+        )
         self.readout = nn.Linear(n_tokens * d, self.n * self.size[0] * self.size[1])
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -66,11 +72,7 @@ class RoadOccupancyHead(OccupancyReadout):
     """
 
     def __init__(self, channels: Sequence[str], n_tokens: int, d: int, size: tuple[int, int]) -> None:
-        super().__init__(len(channels), n_tokens, d, size, "PlannerConfig.road_aux")
-        self.register_buffer(
-            "index", torch.tensor([spaces.RSU_CHANNELS.index(c) for c in channels], dtype=torch.long),
-            persistent=False,
-        )
+        super().__init__(channels, spaces.RSU_CHANNELS, n_tokens, d, size, "PlannerConfig.road_aux")
         self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, "nearest")
 
     def target(self, rsu_bev: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:

@@ -66,39 +66,30 @@ def test_a_planner_with_several_plans_trains_and_logs_its_modes(data, tmp_path):
     assert planner.head.n_modes == 3
 
 
-def test_a_planner_with_the_road_occupancy_head_trains_it_and_reports_it(data, tmp_path):
-    imitate(_cfg(max_steps=3, model=["tiny", "road_aux"]), out=tmp_path, data=data)
+@pytest.mark.parametrize("head, model, channels, keys, absent", [
+    ("road_aux", ["tiny", "road_aux"], ["vehicles", "vrus"],
+     ("train/road_aux", "val/road_aux/vrus_recall", "val/road_aux/vehicles_precision"), None),
+    ("ego_aux", ["tiny", "d2p_late", "ego_aux"], ["vrus"],
+     ("train/ego_aux", "val/ego_aux/vrus_recall", "val/ego_aux/vrus_precision"), "val/road_aux"),
+])
+def test_a_planner_with_an_occupancy_head_trains_it_and_reports_it(data, tmp_path, head, model, channels, keys,
+                                                                    absent):
+    imitate(_cfg(max_steps=3, model=model), out=tmp_path, data=data)
     header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
-    for key in ("train/road_aux", "val/road_aux/vrus_recall", "val/road_aux/vehicles_precision"):
+    for key in keys:
         assert key in header, key
+    if absent is not None:
+        assert not any(k.startswith(absent) for k in header)
     planner, _ = planner_from_checkpoint(tmp_path / "best.pt")
-    assert planner.road_aux is not None and planner.cfg.road_aux.channels == ["vehicles", "vrus"]
+    assert getattr(planner, head) is not None and getattr(planner.cfg, head).channels == channels
     ds = ExpertDataset(data)
     batch = collate([ds[i] for i in range(8)])
     feats = torch.zeros(6, 4), torch.ones(4)
-    off = replace(ImitateConfig().loss, road_aux_weight=0.0)
+    off = replace(ImitateConfig().loss, **{f"{head}_weight": 0.0})
     _, parts, _ = Objective(planner, off, *feats, {"ego": 3, "road": 3})(batch, 0.0)
-    assert "train/road_aux" not in parts  # weight 0: the head is not trained
+    assert f"train/{head}" not in parts  # weight 0: the head is not trained
     _, parts, _ = Objective(planner, ImitateConfig().loss, *feats, {"ego": 3, "road": 3})(batch, 0.0)
-    assert float(parts["train/road_aux"]) > 0
-
-
-def test_a_planner_with_the_ego_occupancy_head_trains_it_and_reports_it(data, tmp_path):
-    imitate(_cfg(max_steps=3, model=["tiny", "d2p_late", "ego_aux"]), out=tmp_path, data=data)
-    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
-    for key in ("train/ego_aux", "val/ego_aux/vrus_recall", "val/ego_aux/vrus_precision"):
-        assert key in header, key
-    assert not any(k.startswith("val/road_aux") for k in header)
-    planner, _ = planner_from_checkpoint(tmp_path / "best.pt")
-    assert planner.ego_aux is not None and planner.cfg.ego_aux.channels == ["vrus"]
-    ds = ExpertDataset(data)
-    batch = collate([ds[i] for i in range(8)])
-    feats = torch.zeros(6, 4), torch.ones(4)
-    off = replace(ImitateConfig().loss, ego_aux_weight=0.0)
-    _, parts, _ = Objective(planner, off, *feats, {"ego": 3, "road": 3})(batch, 0.0)
-    assert "train/ego_aux" not in parts  # weight 0: the head is not trained
-    _, parts, _ = Objective(planner, ImitateConfig().loss, *feats, {"ego": 3, "road": 3})(batch, 0.0)
-    assert float(parts["train/ego_aux"]) > 0
+    assert float(parts[f"train/{head}"]) > 0
 
 
 def test_loss_decreases_when_overfitting_a_fixed_batch(data):

@@ -18,17 +18,26 @@ from d2p_rl.model.config import EncoderConfig
 from d2p_rl.model.layers import conv_stage
 
 
-def raster_to_float(x: torch.Tensor) -> torch.Tensor:
+def raster_to_float(x: torch.Tensor, channels_last: bool = True) -> torch.Tensor:
     """uint8 raster in [0, 255] -> float in [0, 1] (the contract of ``d2p_rl.spaces``): ``x / 255`` in the
     autocast dtype when autocast is on (bf16 in training), else fp32.
 
     Under bf16 autocast the encoder's conv would cast an fp32 raster to bf16 anyway; converting once here
     gives the same values (0..255 are exact in bf16 and both paths round x / 255 once) and saves an fp32
     copy and a cast of the planner's largest tensors. The occupancy maps are then pooled in bf16 too.
+
+    With ``channels_last`` (for a raster a conv reads) the result is laid out channels-last in memory
+    (``(..., H, W, C)``; the shape stays ``(..., C, H, W)``): oneDNN runs the BEV encoders' 4 x 4 patch convs
+    about 2.5x faster on it, forward and backward, than on NCHW, for a transposing copy a quarter dearer
+    than the plain one (README, session 39). Layers that are only resampled (the RSU objects the late
+    fusions warp) take the plain layout, which ``grid_sample`` reads without a copy.
     """
     device = x.device.type
     dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else torch.float32
-    return x.to(dtype).div_(255.0)
+    if not channels_last:
+        return x.to(dtype).div_(255.0)
+    # (..., H, W, C) materialised contiguous, then viewed back as (..., C, H, W): channels-last strides
+    return x.movedim(-3, -1).to(dtype, memory_format=torch.contiguous_format).div_(255.0).movedim(-1, -3)
 
 
 class BEVEncoder(nn.Module):

@@ -102,11 +102,12 @@ class Stream(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, T, C, H, W = x.shape
         f = self.purify(self.encoder(x))  # (B, T, C', h, w)
-        # concatenated in the MotionNetwork's Conv3d memory layout (B, C, T, h, w): the cat copies anyway,
-        # so the MotionNetwork's transpose to channels-first then needs no second copy
+        # concatenated channels-last, (B, T, h, w, C) in memory: the MotionNetwork's transpose to (B, C, T, h, w)
+        # is then a channels_last_3d view, on which oneDNN runs its Conv3d stack about 2.5x faster, forward
+        # and backward, than on the contiguous layout (README, session 39); the cat copies anyway
         occ = self.occupancy(x)  # (B, T, n_occ, h, w)
-        y = torch.cat([f.transpose(1, 2), occ.transpose(1, 2)], dim=1)  # (B, C' + n_occ, T, h, w)
-        return y.transpose(1, 2)  # (B, T, C' + n_occ, h, w), a view
+        y = torch.cat([f.movedim(2, -1), occ.movedim(2, -1)], dim=-1)  # (B, T, h, w, C' + n_occ)
+        return y.movedim(-1, 2)  # (B, T, C' + n_occ, h, w), a view
 
 
 def grid_sizes(cfg: PlannerConfig) -> dict[str, tuple[int, int]]:
@@ -265,7 +266,7 @@ class ObjectMerge(nn.Module):
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers as float (B_r, T, n, H, W)."""
-        return raster_to_float(rsu_bev.index_select(2, self.rsu_index))
+        return raster_to_float(rsu_bev.index_select(2, self.rsu_index), channels_last=False)  # warped, not convolved
 
     def newest_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """The merged ego raster's newest frame, (B, C, H, W) float, from a batch of observations (one RSU
@@ -273,17 +274,22 @@ class ObjectMerge(nn.Module):
         head's label)."""
         valid, pose = rsu_link(obs)
         road = self.encode(obs["rsu_bev"][:, -1:])  # (B, 1, n, H_r, W_r)
-        return self(raster_to_float(obs["bev"][:, -1:]), road, valid, pose)[:, 0]  # (B, C, H, W)
+        return self(obs["bev"][:, -1:], road, valid, pose)[:, 0]  # (B, C, H, W)
 
     def forward(
         self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
     ) -> torch.Tensor:
-        """Ego raster (B, T, C, H, W) float + RSU layers (B_r, T, n, H_r, W_r) -> merged ego raster."""
-        B, T, C, H, W = bev.shape
+        """Ego raster (B, T, C, H, W) uint8 + RSU layers (B_r, T, n, H_r, W_r) float -> merged ego raster, float.
+
+        The raster is converted here (:func:`raster_to_float`) and merged into that fresh tensor in place:
+        two full-size copies fewer than merging into a copy of a float input (README, session 39).
+        """
+        merged = raster_to_float(bev)  # (B, T, C, H, W), owned here: written in place below
+        B, T, C, H, W = merged.shape
         Br, _, n, Hr, Wr = road.shape
         warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size)  # (B, T*n, H, W)
         warped = warped.reshape(B, T, n, H, W)  # (B, T, n, H, W)
-        warped = torch.where(valid[:, None, None, None, None], warped, torch.zeros_like(warped))
+        warped = warped.masked_fill_(~valid.reshape(B, 1, 1, 1, 1), 0.0)  # no message: nothing to merge
         obj_r, vel_r = (
             warped[:, :, : self.n_obj],
             warped[:, :, self.n_obj :] - VELOCITY_ZERO,
@@ -293,13 +299,13 @@ class ObjectMerge(nn.Module):
         vx = c * vel_r[:, :, 0] - s * vel_r[:, :, 1]  # (B, T, H, W): RSU axes -> ego axes
         vy = s * vel_r[:, :, 0] + c * vel_r[:, :, 1]  # (B, T, H, W)
         vel_r = torch.stack([vx, vy], dim=2) + VELOCITY_ZERO  # (B, T, 2, H, W)
-        obj_e = bev.index_select(2, self.obj_index)  # (B, T, n_obj, H, W)
+        obj_e = merged.index_select(2, self.obj_index)  # (B, T, n_obj, H, W)
         rsu_only = (obj_r.amax(2, keepdim=True) > 0.5) & (
             obj_e.amax(2, keepdim=True) <= 0.5
         )  # (B, T, 1, H, W)
-        vel = torch.where(rsu_only, vel_r, bev.index_select(2, self.vel_index))  # (B, T, 2, H, W)
-        merged = bev.index_copy(2, self.obj_index, torch.maximum(obj_e, obj_r))
-        return merged.index_copy(2, self.vel_index, vel)  # (B, T, C, H, W)
+        vel = torch.where(rsu_only, vel_r, merged.index_select(2, self.vel_index))  # (B, T, 2, H, W)
+        merged.index_copy_(2, self.obj_index, torch.maximum(obj_e, obj_r))
+        return merged.index_copy_(2, self.vel_index, vel)  # (B, T, C, H, W)
 
 
 class LateFusion(nn.Module):
@@ -323,7 +329,7 @@ class LateFusion(nn.Module):
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
-        ego = self.ego(self.merge(raster_to_float(obs["bev"]), road, valid, pose))
+        ego = self.ego(self.merge(obs["bev"], road, valid, pose))
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
         return StreamTokens(ego.tokens, mask, self.types, logits, experts)
@@ -343,7 +349,7 @@ class PlanningLateFusion(PlanningFusion):
 
     def ego_raster(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures, valid: torch.Tensor,
                    pose: torch.Tensor) -> torch.Tensor:
-        return self.merge(raster_to_float(obs["bev"]), road[1], valid, pose)
+        return self.merge(obs["bev"], road[1], valid, pose)
 
     def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         return road[0]

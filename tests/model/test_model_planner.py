@@ -157,6 +157,23 @@ def test_raster_to_float_converts_once_to_the_autocast_dtype():
     assert half.min() == 0 and half.max() == 1
 
 
+def test_rasters_reach_the_convs_channels_last():
+    """The layout the encoders' and MotionNetworks' oneDNN convs are fast on (README, session 39): the float
+    raster is channels-last per frame, the [features; occupancy] maps are channels_last_3d once transposed to
+    the Conv3d layout, and the values are those of the plain layout."""
+    from d2p_rl.model.encoder import raster_to_float
+
+    x = torch.randint(0, 256, (2, 5, 8, 64, 64), dtype=torch.uint8)
+    out, plain = raster_to_float(x), raster_to_float(x, channels_last=False)
+    assert out.shape == plain.shape == x.shape and torch.equal(out, plain)
+    assert out.reshape(10, 8, 64, 64).is_contiguous(memory_format=torch.channels_last)
+    assert plain.is_contiguous()
+    stream = _tiny("default").fusion.ego.stream
+    y = stream(out)  # (B, T, C, h, w)
+    assert y.transpose(1, 2).is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(y, stream(plain))
+
+
 def test_d2p_late_merges_an_rsu_only_object_into_the_ego_stream_input():
     """``planning_late``'s ego stream reads the raster ``late_fusion`` builds (the same merge), while the road
     stream is D2P's."""
@@ -165,7 +182,7 @@ def test_d2p_late_merges_an_rsu_only_object_into_the_ego_stream_input():
     valid, pose = rsu_link(obs)
     road = d2p_late.encode_road(obs["rsu_bev"])
     merged = d2p_late.fusion.ego_raster(obs, road, valid, pose)
-    expected = late.fusion.merge(raster_to_float(obs["bev"]), late.encode_road(obs["rsu_bev"]), valid, pose)
+    expected = late.fusion.merge(obs["bev"], late.encode_road(obs["rsu_bev"]), valid, pose)
     torch.testing.assert_close(merged, expected)
     assert not torch.equal(merged, raster_to_float(obs["bev"]))
     assert road[0].shape[1] == d2p_late.cfg.road_motion.out_channels

@@ -239,9 +239,19 @@ class LateFusionConfig:
     object_channels: list[str] = field(default_factory=lambda: ["vehicles", "vrus"])
     velocity_channels: list[str] = field(default_factory=lambda: ["vx", "vy"])
     warp_mode: str = "nearest"
+    # [x_min, x_max, half_width] [m], a box in the ego frame: the RSU draws every car it sees, the receiving
+    # vehicle too, and after the latency that drawing lies on and behind the ego; RSU-only object pixels in the
+    # box are dropped before the merge (the ego's own detection removed, as late fusion does). [] keeps them.
+    self_box: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _choice("LateFusionConfig", "warp_mode", self.warp_mode, WARP_MODES)
+        if self.self_box and (len(self.self_box) != 3 or not self.self_box[0] < self.self_box[1]
+                              or not self.self_box[2] > 0):
+            raise ValueError(
+                f"LateFusionConfig.self_box = {list(self.self_box)!r}; give [] or [x_min, x_max, half_width] "
+                "in metres with x_min < x_max and half_width > 0"
+            )
         if len(self.velocity_channels) != 2:
             raise ValueError(
                 f"LateFusionConfig.velocity_channels = {self.velocity_channels!r}; "

@@ -236,6 +236,17 @@ class NoFusion(nn.Module):
         return StreamTokens(ego.tokens, mask, self.types, logits, experts)
 
 
+def self_box_mask(box: Sequence[float]) -> torch.Tensor | None:
+    """(H, W) bool of the ego-raster cells whose centres lie in ``box`` = [x_min, x_max, half_width] [m] of the
+    ego frame (``LateFusionConfig.self_box``); None for an empty box."""
+    if not box:
+        return None
+    x_min, x_max, half = box
+    cells = torch.from_numpy(spaces.EGO_GRID.cell_centres())  # (H, W, 2) ego-frame x, y
+    x, y = cells[..., 0], cells[..., 1]
+    return (x >= x_min) & (x <= x_max) & (y.abs() <= half)
+
+
 class ObjectMerge(nn.Module):
     """RSU object layers warped into the ego raster and merged (``PlannerConfig.late``).
 
@@ -263,6 +274,7 @@ class ObjectMerge(nn.Module):
         )
         self.n_obj = len(lc.object_channels)
         self.size = spaces.EGO_GRID.shape
+        self.register_buffer("self_mask", self_box_mask(lc.self_box), persistent=False)  # (H, W) or None
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers as float (B_r, T, n, H, W)."""
@@ -290,6 +302,8 @@ class ObjectMerge(nn.Module):
         warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size)  # (B, T*n, H, W)
         warped = warped.reshape(B, T, n, H, W)  # (B, T, n, H, W)
         warped = warped.masked_fill_(~valid.reshape(B, 1, 1, 1, 1), 0.0)  # no message: nothing to merge
+        if self.self_mask is not None:  # the RSU's drawing of the ego itself
+            warped[:, :, : self.n_obj].masked_fill_(self.self_mask, 0.0)
         obj_r, vel_r = (
             warped[:, :, : self.n_obj],
             warped[:, :, self.n_obj :] - VELOCITY_ZERO,

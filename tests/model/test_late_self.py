@@ -1,0 +1,57 @@
+"""``late.self_box`` (overlay ``late_self``): the late merge drops the RSU's drawing of the receiving vehicle."""
+
+import pytest
+import torch
+
+from d2p_rl import spaces
+from d2p_rl.model import build_planner, load_planner_config
+from d2p_rl.model.bench import random_observation
+from d2p_rl.model.config import LateFusionConfig
+from d2p_rl.model.fusion import rsu_link, self_box_mask
+
+VEHICLES = spaces.EGO_CHANNELS.index("vehicles")
+
+
+def _merge(*names: str):
+    torch.manual_seed(0)
+    return build_planner(load_planner_config("tiny", *names)).fusion.merge
+
+
+def _rsu_pixel(x: float, y: float) -> tuple[int, int]:
+    g = spaces.RSU_GRID
+    return int((g.x_max - x) / g.res), int((g.y_max - y) / g.res)
+
+
+def _ego_pixel(x: float, y: float) -> tuple[int, int]:
+    e = spaces.EGO_GRID
+    return int((e.x_max - x) / e.res), int((e.y_max - y) / e.res)
+
+
+@pytest.mark.parametrize("fusion", ["d2p_late", "late_fusion"])
+def test_the_rsus_drawing_of_the_ego_is_dropped_and_nothing_else(fusion):
+    """RSU frame = ego frame (identity pose): the RSU's car on the ego (x = -1.5 m) is merged without the box and
+    dropped with it; its car ahead (x = 11.5 m) and the ego's own pixel inside the box are kept either way."""
+    plain, clear = _merge(fusion), _merge(fusion, "late_self")
+    obs = random_observation(1, "cpu", torch.Generator().manual_seed(0), rsu_valid=1.0)
+    obs["bev"], obs["rsu_bev"] = torch.zeros_like(obs["bev"]), torch.zeros_like(obs["rsu_bev"])
+    obs["rsu_pose"] = torch.zeros_like(obs["rsu_pose"])
+    rsu_vehicles = spaces.RSU_CHANNELS.index("vehicles")
+    for x, y in ((-1.5, 0.5), (11.5, 1.5)):
+        obs["rsu_bev"][0, :, rsu_vehicles][(slice(None), *_rsu_pixel(x, y))] = 255
+    own = _ego_pixel(-6.0, 0.0)
+    obs["bev"][0, :, VEHICLES][(slice(None), *own)] = 255
+    valid, pose = rsu_link(obs)
+    box = self_box_mask(LateFusionConfig(self_box=[-7.5, 3.0, 1.5]).self_box)  # the overlay's box
+    assert box is not None and box[own] and not box[_ego_pixel(11.5, 1.5)]
+    with_self = plain(obs["bev"], plain.encode(obs["rsu_bev"]), valid, pose)[0, -1, VEHICLES] > 0.5  # (H, W)
+    without = clear(obs["bev"], clear.encode(obs["rsu_bev"]), valid, pose)[0, -1, VEHICLES] > 0.5
+    assert (with_self & box).sum() > 1  # the drawing of the ego, and the ego's own pixel
+    assert (without & box).nonzero().tolist() == [list(own)]
+    assert torch.equal(with_self & ~box, without & ~box) and (without & ~box).any()  # the car ahead
+
+
+def test_without_a_box_nothing_is_dropped_and_bad_boxes_are_refused():
+    assert self_box_mask([]) is None and _merge("d2p_late").self_mask is None
+    for box in ([1.0, 2.0], [3.0, -7.5, 1.5], [-7.5, 3.0, 0.0]):
+        with pytest.raises(ValueError, match="self_box"):
+            LateFusionConfig(self_box=box)

@@ -252,6 +252,8 @@ class ObjectMerge(nn.Module):
 
     Object layers merge by max; velocity layers (assumed in the RSU frame's axes, as every raster is in
     its own frame) are rotated into the ego axes and used where the RSU sees an object the ego does not.
+    With ``late.self_box`` the RSU's object pixels inside that ego-frame box are dropped first: the RSU draws
+    the receiving vehicle too, and after the latency that drawing lies on and behind it.
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:

@@ -10,7 +10,8 @@ Two block types, picked by ``MotionConfig.variant`` from :data:`MOTION_BLOCKS`:
 Both end with a T x 1 x 1 conv that folds the history into one map.
 
 Default: ``2plus1d``, chosen by measurement (fp32, this project's 2-core CPU, best and median steps of
-interleaved repeats because the machine is shared; FLOPs from ``torch.utils.flop_counter``):
+interleaved repeats because the machine is shared; FLOPs from ``torch.utils.flop_counter``; measured on the
+contiguous layout, before the streams fed the Conv3d stacks ``channels_last_3d`` in session 39):
 
 - ``paper`` width (d = 256, 256-channel output): the 3D stack is 72 % of the planner's forward FLOPs
   (8.17 GFLOP per sample); (2+1)D cuts the planner to 5.70 GFLOP (-30 %) and was about 20 % faster

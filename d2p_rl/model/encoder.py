@@ -28,7 +28,7 @@ def raster_to_float(x: torch.Tensor, channels_last: bool = True) -> torch.Tensor
 
     With ``channels_last`` (for a raster a conv reads) the result is laid out channels-last in memory
     (``(..., H, W, C)``; the shape stays ``(..., C, H, W)``): oneDNN runs the BEV encoders' 4 x 4 patch convs
-    about 2.5x faster on it, forward and backward, than on NCHW, for a transposing copy a quarter dearer
+    about 2x faster on it, forward and backward, than on NCHW, for a transposing copy a quarter dearer
     than the plain one (README, session 39). Layers that are only resampled (the RSU objects the late
     fusions warp) take the plain layout, which ``grid_sample`` reads without a copy.
     """

@@ -3,5 +3,6 @@
 # drawing lies on and up to ~5 m behind the ego, a third of the RSU-only vehicle pixels of a merged raster
 # (README, session 39). Box: the 5 x 2 m car, 600 ms at 8 m/s behind it, 0.5 m of pose noise about it.
 # Compose onto a late fusion: `model=[default,d2p_late,ego_aux,late_self]`.
+name: late_self
 late:
   self_box: [-7.5, 3.0, 1.5]  # [x_min, x_max, half_width] [m], ego frame

@@ -303,7 +303,7 @@ class ObjectMerge(nn.Module):
         Br, _, n, Hr, Wr = road.shape
         warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size)  # (B, T*n, H, W)
         warped = warped.reshape(B, T, n, H, W)  # (B, T, n, H, W)
-        warped = warped.masked_fill_(~valid.reshape(B, 1, 1, 1, 1), 0.0)  # no message: nothing to merge
+        warped.masked_fill_(~valid.reshape(B, 1, 1, 1, 1), 0.0)  # no message: nothing to merge
         if self.self_mask is not None:  # the RSU's drawing of the ego itself
             warped[:, :, : self.n_obj].masked_fill_(self.self_mask, 0.0)
         obj_r, vel_r = (

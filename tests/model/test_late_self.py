@@ -1,5 +1,6 @@
 """``late.self_box`` (overlay ``late_self``): the late merge drops the RSU's drawing of the receiving vehicle."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -17,14 +18,10 @@ def _merge(*names: str):
     return build_planner(load_planner_config("tiny", *names)).fusion.merge
 
 
-def _rsu_pixel(x: float, y: float) -> tuple[int, int]:
-    g = spaces.RSU_GRID
-    return int((g.x_max - x) / g.res), int((g.y_max - y) / g.res)
-
-
-def _ego_pixel(x: float, y: float) -> tuple[int, int]:
-    e = spaces.EGO_GRID
-    return int((e.x_max - x) / e.res), int((e.y_max - y) / e.res)
+def _pixel(grid, x: float, y: float) -> tuple[int, int]:
+    """The (row, col) of the pixel of ``grid`` that holds frame point (x, y) [m]."""
+    row, col = np.floor(grid.to_pixel((x, y)) + 0.5).astype(int)
+    return int(row), int(col)
 
 
 @pytest.mark.parametrize("fusion", ["d2p_late", "late_fusion"])
@@ -37,12 +34,12 @@ def test_the_rsus_drawing_of_the_ego_is_dropped_and_nothing_else(fusion):
     obs["rsu_pose"] = torch.zeros_like(obs["rsu_pose"])
     rsu_vehicles = spaces.RSU_CHANNELS.index("vehicles")
     for x, y in ((-1.5, 0.5), (11.5, 1.5)):
-        obs["rsu_bev"][0, :, rsu_vehicles][(slice(None), *_rsu_pixel(x, y))] = 255
-    own = _ego_pixel(-6.0, 0.0)
+        obs["rsu_bev"][0, :, rsu_vehicles][(slice(None), *_pixel(spaces.RSU_GRID, x, y))] = 255
+    own = _pixel(spaces.EGO_GRID, -6.0, 0.0)
     obs["bev"][0, :, VEHICLES][(slice(None), *own)] = 255
     valid, pose = rsu_link(obs)
-    box = self_box_mask(LateFusionConfig(self_box=[-7.5, 3.0, 1.5]).self_box)  # the overlay's box
-    assert box is not None and box[own] and not box[_ego_pixel(11.5, 1.5)]
+    box = clear.self_mask  # (H, W): the overlay's box
+    assert box is not None and box[own] and not box[_pixel(spaces.EGO_GRID, 11.5, 1.5)]
     with_self = plain(obs["bev"], plain.encode(obs["rsu_bev"]), valid, pose)[0, -1, VEHICLES] > 0.5  # (H, W)
     without = clear(obs["bev"], clear.encode(obs["rsu_bev"]), valid, pose)[0, -1, VEHICLES] > 0.5
     assert (with_self & box).sum() > 1  # the drawing of the ego, and the ego's own pixel

@@ -361,6 +361,21 @@ def split_by_route(dataset: ExpertDataset | ConcatExpertDataset, val_fraction: f
 ROUTE_BLOCK = 10**9  # route ids of the k-th dataset of a ConcatExpertDataset are offset by k * ROUTE_BLOCK
 
 
+RASTER_KEYS = ("bev", "rsu_bev")  # (C, H, W) uint8 frames, kept channels-last in RAM (:func:`_frame_store`)
+
+
+def _frame_store(n: int, like: torch.Tensor) -> torch.Tensor:
+    """An empty (n, *like.shape[1:]) store for the in-RAM frames of key ``like``. A raster's store has the
+    shape (n, C, H, W) but channels-last memory ((n, H, W, C) contiguous): a batch gathered from it is laid
+    out as the planner's convs read it (``model.encoder.raster_to_float``), so the uint8 -> float conversion
+    of every step is a plain copy instead of a transposing one (about 5 % of a training step, README
+    session 40). The transposition is paid once here, when the frames are loaded."""
+    if like.dim() != 4:
+        return torch.empty((n, *like.shape[1:]), dtype=like.dtype)
+    _, C, H, W = like.shape
+    return torch.empty((n, H, W, C), dtype=like.dtype).movedim(-1, 1)  # (n, C, H, W), channels-last strides
+
+
 def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
     """Copy the frames of every episode of ``datasets`` into one in-RAM tensor per key, shared by all of
     them, so that a batch drawn across datasets (expert data and DAgger rounds) is one ``index_select`` per
@@ -371,8 +386,7 @@ def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
     lengths = [len(f["step"]) for f in frames]
     total = sum(lengths)
     common = set.intersection(*(set(f) for f in frames))  # a field some episodes lack (newer code wrote the others)
-    mem = {key: torch.empty((total + (key == "rsu_bev"), *value.shape[1:]), dtype=value.dtype)
-           for key, value in frames[0].items() if key in common}
+    mem = {key: _frame_store(total + (key == "rsu_bev"), value) for key, value in frames[0].items() if key in common}
     mem["rsu_bev"][total] = 0
     starts, row = [], 0
     for f, n in zip(frames, lengths):
@@ -402,8 +416,11 @@ def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: to
     ``rsu_hist`` (B, T) rows of the ego / RSU histories, ``rows`` (B,) the current frames.
     ``index_select`` on flat rows is about twice as fast as advanced indexing of the rasters here."""
     B, T = hist.shape
-    out = {"bev": mem["bev"].index_select(0, hist.reshape(-1)).view(B, T, *mem["bev"].shape[1:]),  # (B, T, C, H, W)
-           "rsu_bev": mem["rsu_bev"].index_select(0, rsu_hist.reshape(-1)).view(B, T, *mem["rsu_bev"].shape[1:])}
+    out = {}
+    for key, h in zip(RASTER_KEYS, (hist, rsu_hist)):
+        rows_hwc = mem[key].movedim(1, -1)  # (N, H, W, C), contiguous in RAM (:func:`_frame_store`)
+        picked = rows_hwc.index_select(0, h.reshape(-1)).view(B, T, *rows_hwc.shape[1:])  # (B, T, H, W, C)
+        out[key] = picked.movedim(-1, 2)  # (B, T, C, H, W), channels-last in memory
     for key in FLOAT_KEYS:
         out[key] = mem[key].index_select(0, rows).to(torch.float32)
     for key in LABEL_KEYS:

@@ -135,6 +135,9 @@ def test_batch_equals_collated_items(dataset_root, in_memory):
     assert set(ref) == set(got)
     for k in ref:
         assert got[k].dtype == ref[k].dtype and torch.equal(got[k], ref[k]), k
+    if in_memory:  # gathered from the channels-last store: (B, T, C, H, W) with the channels innermost in memory
+        for k in ("bev", "rsu_bev"):
+            assert got[k].shape == ref[k].shape and got[k].movedim(2, -1).is_contiguous(), k
     other = ExpertDataset(dataset_root, exclude_status=(), min_future=5)
     cat = ConcatExpertDataset([ds, other.load_into_memory() if not in_memory else other])
     cidx = np.random.default_rng(1).permutation(len(cat))[:60]

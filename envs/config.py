@@ -61,6 +61,10 @@ class EnvConfig:
     building_size: float = 32.0  # [m] side of each square corner building
     n_rays: int = 360  # rays of the line-of-sight computation per view
     vru_margin: float = 0.0  # [m] seen cyclists and pedestrians are drawn this much larger on every side (rasters only)
+    # [0-1] how much of the route band's value tells the route's right of way at the junction (rasters only): 0
+    # draws every route at 255; 1 at 255 * (p + 1) / (p_max + 1), p the priority of its junction lane (highway-env:
+    # 3 major road straight or right, 2 major left, 1 minor straight or right, 0 minor left; raster.route_value)
+    route_priority: float = 0.0
     target_distance: float = 10.0  # [m] the target point lies this far ahead along the route
     route_exit_length: float = 30.0  # [m] the route ends this far into the exit lane
     blocked_time: float = 8.0  # [s] no progress for this long ends the route (agent blocked)
@@ -82,6 +86,7 @@ class EnvConfig:
         check_range("env.traffic_scale", self.traffic_scale, 0.0)
         check_range("env.n_rays", self.n_rays, 8)
         check_range("env.vru_margin", self.vru_margin, 0.0)
+        check_range("env.route_priority", self.route_priority, 0.0, 1.0)
         check_range("env.target_distance", self.target_distance, 0.5)
         check_range("env.blocked_time", self.blocked_time, 0.2)
         check_range("env.route_deviation", self.route_deviation, 0.5)

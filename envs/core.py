@@ -27,7 +27,7 @@ from d2p_rl.config import merge_config
 from d2p_rl.envs.channel import V2XChannel
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FollowerConfig, WaypointFollower
-from d2p_rl.envs.raster import Objects, Rasterizer, StaticMap
+from d2p_rl.envs.raster import Objects, Rasterizer, StaticMap, route_value
 from d2p_rl.envs.scenarios import SCENARIOS, ScenarioSpec
 from d2p_rl.envs.scoring import STATUS, RouteScore
 from d2p_rl.envs.world import (
@@ -268,8 +268,9 @@ class V2XParallelEnv(ParallelEnv):
             score = RouteScore(route.polyline, route.cumlen, cfg.blocked_time, cfg.blocked_speed,
                                cfg.route_deviation)
             follower = WaypointFollower(self.follower_config, world.sim_dt)
-            self.vehicles[name] = _Vehicle(name, ego, route, self.rasterizer.prepare_route(route.polyline),
-                                           score, follower, deque(maxlen=S.T_HIST))
+            band = self.rasterizer.prepare_route(route.polyline,
+                                                 value=route_value(net, route.lane_indices[1], cfg.route_priority))
+            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST))
         for car in spec.parked:
             world.add_parked(car.position, car.heading)
         self._pending_cars = sorted(spec.cars, key=lambda c: c.time)

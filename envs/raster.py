@@ -125,6 +125,25 @@ def give_way_lines(network: RoadNetwork) -> list[np.ndarray]:
     return out
 
 
+def route_value(network: RoadNetwork, junction_lane: tuple, weight: float) -> int:
+    """The pixel value of a route band whose junction lane is ``junction_lane``: ``ON`` scaled towards
+    ``ON * (p + 1) / (p_max + 1)`` by ``weight`` (``env.route_priority``), ``p`` the lane's priority and ``p_max``
+    the highest priority of a junction lane of ``network`` (lanes from ``ir<c>``).
+
+    Why: who yields is decided by the junction lane's priority (highway-env's regulation and the expert both
+    use it: major before minor road, a left turn after the oncoming traffic of its road), and the raster shows
+    only half of it: the give-way lines say major or minor road, not that a left turn yields. Lane priorities
+    are part of any lane-level map (OpenDRIVE junction priorities, Lanelet2 right-of-way rules), and the route
+    band is the map's answer to "where do I go": drawing its value from the priority tells the planner its
+    right of way without telling it anything about the other road users. With ``weight`` 0 every route is
+    drawn at ``ON``, as before session 40."""
+    ranks = [lane.priority for _from, tos in network.graph.items() if _from.startswith("ir")
+             for lanes in tos.values() for lane in lanes]
+    p_max = max(ranks) if ranks else 0
+    p = network.get_lane(junction_lane).priority
+    return int(round(ON * (1.0 - weight * (1.0 - (p + 1) / (p_max + 1)))))
+
+
 @dataclass
 class StaticMap:
     """Everything that does not move, in world (highway-env) coordinates.
@@ -554,10 +573,13 @@ class Rasterizer:
         self._tables[grid] = tab
         return tab
 
-    def prepare_route(self, route: np.ndarray, width: float | None = None) -> RouteRaster:
+    def prepare_route(self, route: np.ndarray, width: float | None = None, value: int = ON) -> RouteRaster:
         """Rasterise a route polyline ``(K, 2)`` (world) once as a band of ``width`` (default
-        ``route_width``) on this rasteriser's world lattice; pass the handle to every :meth:`ego_view` of
-        the episode. Costs well under a millisecond for a 200 m route."""
+        ``route_width``) and pixel value ``value`` (1-255; :func:`route_value`) on this rasteriser's world
+        lattice; pass the handle to every :meth:`ego_view` of the episode. Costs well under a millisecond for a
+        200 m route."""
+        if not 1 <= int(value) <= ON:
+            raise ValueError(f"prepare_route: value={value} is not a pixel value in [1, {ON}]")
         pts = np.asarray(route, dtype=np.float64).reshape(-1, 2)
         w = self.route_width if width is None else float(width)
         win0 = self._window
@@ -576,7 +598,7 @@ class Rasterizer:
         win = _WorldWindow(win0.x0 + kx * win0.res, win0.y0 + ky * win0.res, win0.res, loose.nx + 1, loose.ny + 1)
         band = _rasterise_bands(win, [pts], [0.5 * w])
         _clear_border(band)
-        return RouteRaster(win, (kx, ky), self._lattice, band.ravel().astype(np.uint8) * np.uint8(ON), pts.copy(), w)
+        return RouteRaster(win, (kx, ky), self._lattice, band.ravel().astype(np.uint8) * np.uint8(value), pts.copy(), w)
 
     def _route_handle(self, route: RouteRaster | np.ndarray) -> RouteRaster:
         """A handle for ``route``: itself, or a cached raster of an array keyed by its *content*

@@ -22,7 +22,7 @@ E = TypeVar("E")
 
 # How the rasters a planner reads are drawn (the env keys that change observations, not the scene): recorded
 # in every planner checkpoint from its training data; checkpoints written before it was recorded drew them so.
-DEFAULT_OBSERVATION: dict[str, float] = {"vru_margin": 0.0}  # [m] env.vru_margin
+DEFAULT_OBSERVATION: dict[str, float] = {"vru_margin": 0.0, "route_priority": 0.0}  # [m], [0-1]
 
 
 def observation_settings(ckpt: dict) -> dict[str, float]:

@@ -801,8 +801,8 @@ def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig
 
 
 def dataset_observation(parts: Sequence[ExpertDataset]) -> dict[str, float]:
-    """How the rasters of ``parts`` were drawn (their collect config's ``env.vru_margin``); datasets drawn
-    differently cannot train one planner (the same road user would look two ways)."""
+    """How the rasters of ``parts`` were drawn (the ``DEFAULT_OBSERVATION`` keys of their collect config's ``env``);
+    datasets drawn differently cannot train one planner (the same road user would look two ways)."""
     drawn = {str(d.root): {k: float(d.manifest.get("config", {}).get("env", {}).get(k, v))
                            for k, v in DEFAULT_OBSERVATION.items()} for d in parts}
     for key in DEFAULT_OBSERVATION:

@@ -371,3 +371,32 @@ def test_env_vru_margin_reaches_both_rasters():
     assert counts[0.0][0] > 0 and counts[1.0][0] >= 5 * counts[0.0][0]
     with pytest.raises(ValueError, match="env.vru_margin"):
         EnvConfig(vru_margin=-1.0)
+
+
+def test_route_priority_draws_the_route_band_at_its_junction_lane_priority():
+    """``env.route_priority=1`` draws each vehicle's route at 255 * (p + 1) / 4 (p its junction lane's priority:
+    3 major straight or right, 2 major left, 1 minor straight or right, 0 minor left) on the same pixels as
+    ``route_priority=0``, which draws every route at 255; halfway weights go halfway."""
+    from d2p_rl.envs import V2XParallelEnv
+    from d2p_rl.envs.config import EnvConfig
+    from d2p_rl.envs.raster import route_value
+
+    layers, seen = {}, set()
+    for w in (0.0, 0.5, 1.0):
+        env = V2XParallelEnv(EnvConfig(scenario="any", n_vehicles=4, route_priority=w))
+        obs, _ = env.reset(seed=3)
+        net = env.world.road.network
+        for a, v in env.vehicles.items():
+            p = net.get_lane(v.route.lane_indices[1]).priority
+            layer = obs[a]["bev"][-1, EGO["route"]]
+            values = set(np.unique(layer).tolist())
+            want = round(255 * (1 - w * (1 - (p + 1) / 4)))
+            assert values == {0, want}, (a, w, p, values)
+            assert route_value(net, v.route.lane_indices[1], w) == want
+            layers[(a, w)] = layer > 0
+            seen.add(p)
+    for a in env.vehicles:
+        assert np.array_equal(layers[(a, 0.0)], layers[(a, 1.0)])  # the same band, another value
+    assert len(seen) >= 2  # the seed gives routes of different priorities (the values above differ)
+    with pytest.raises(ValueError, match="env.route_priority"):
+        EnvConfig(route_priority=1.5)

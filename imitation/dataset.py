@@ -364,13 +364,14 @@ ROUTE_BLOCK = 10**9  # route ids of the k-th dataset of a ConcatExpertDataset ar
 RASTER_KEYS = ("bev", "rsu_bev")  # (C, H, W) uint8 frames, kept channels-last in RAM (:func:`_frame_store`)
 
 
-def _frame_store(n: int, like: torch.Tensor) -> torch.Tensor:
-    """An empty (n, *like.shape[1:]) store for the in-RAM frames of key ``like``. A raster's store has the
-    shape (n, C, H, W) but channels-last memory ((n, H, W, C) contiguous): a batch gathered from it is laid
-    out as the planner's convs read it (``model.encoder.raster_to_float``), so the uint8 -> float conversion
-    of every step is a plain copy instead of a transposing one (about 5 % of a training step, README
-    session 40). The transposition is paid once here, when the frames are loaded."""
-    if like.dim() != 4:
+def _frame_store(key: str, n: int, like: torch.Tensor) -> torch.Tensor:
+    """An empty (n, *like.shape[1:]) store for ``n`` in-RAM frames of ``key``, ``like`` its frames of one episode.
+    A raster's (``RASTER_KEYS``) store has the shape (n, C, H, W) but channels-last memory ((n, H, W, C)
+    contiguous): a batch gathered from it is laid out as the planner's convs read it
+    (``model.encoder.raster_to_float``), so the uint8 -> float conversion of every step is a plain copy instead of a
+    transposing one (about 5 % of a training step, README session 40). The transposition is paid once here, when
+    the frames are loaded."""
+    if key not in RASTER_KEYS:
         return torch.empty((n, *like.shape[1:]), dtype=like.dtype)
     _, C, H, W = like.shape
     return torch.empty((n, H, W, C), dtype=like.dtype).movedim(-1, 1)  # (n, C, H, W), channels-last strides
@@ -386,7 +387,8 @@ def load_frames(datasets: Sequence[ExpertDataset]) -> dict[str, torch.Tensor]:
     lengths = [len(f["step"]) for f in frames]
     total = sum(lengths)
     common = set.intersection(*(set(f) for f in frames))  # a field some episodes lack (newer code wrote the others)
-    mem = {key: _frame_store(total + (key == "rsu_bev"), value) for key, value in frames[0].items() if key in common}
+    mem = {key: _frame_store(key, total + (key == "rsu_bev"), value) for key, value in frames[0].items()
+           if key in common}
     mem["rsu_bev"][total] = 0
     starts, row = [], 0
     for f, n in zip(frames, lengths):

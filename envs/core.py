@@ -269,7 +269,7 @@ class V2XParallelEnv(ParallelEnv):
                                cfg.route_deviation)
             follower = WaypointFollower(self.follower_config, world.sim_dt)
             band = self.rasterizer.prepare_route(route.polyline,
-                                                 value=route_value(net, route.lane_indices[1], cfg.route_priority))
+                                                 value=route_value(net, route.junction_lane, cfg.route_priority))
             self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST))
         for car in spec.parked:
             world.add_parked(car.position, car.heading)

@@ -212,7 +212,7 @@ class ExpertPolicy:
 
     def _priority(self, env, agent: str) -> tuple[int, int]:
         v = env.vehicles[agent]
-        lane = env.world.road.network.get_lane(v.route.lane_indices[1])
+        lane = env.world.road.network.get_lane(v.route.junction_lane)
         return lane.priority, -env.vehicle_agents.index(agent)
 
     def _conflicts(self, env, agent, me, sig, pts, v, others: list) -> list[tuple[float, float, float]]:

@@ -200,6 +200,11 @@ class Route:
     def length(self) -> float:
         return float(self.cumlen[-1])
 
+    @property
+    def junction_lane(self) -> tuple[str, str, int]:
+        """The lane through the intersection (``ir<a> -> il<e>``): its priority says who yields."""
+        return self.lane_indices[1]
+
     def point_at(self, s: float) -> np.ndarray:
         """World point at arclength ``s`` (clamped to the route): :meth:`points_at` of one value. The hot
         callers (the expert's path, forecasts and plan rollout) pass all their arclengths at once."""

@@ -419,7 +419,7 @@ def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: to
     ``index_select`` on flat rows is about twice as fast as advanced indexing of the rasters here."""
     B, T = hist.shape
     out = {}
-    for key, h in zip(RASTER_KEYS, (hist, rsu_hist)):
+    for key, h in {"bev": hist, "rsu_bev": rsu_hist}.items():
         rows_hwc = mem[key].movedim(1, -1)  # (N, H, W, C), contiguous in RAM (:func:`_frame_store`)
         picked = rows_hwc.index_select(0, h.reshape(-1)).view(B, T, *rows_hwc.shape[1:])  # (B, T, H, W, C)
         out[key] = picked.movedim(-1, 2)  # (B, T, C, H, W), channels-last in memory

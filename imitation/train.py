@@ -213,6 +213,9 @@ class DaggerConfig:
     # (28.6 min from nothing) but drove 7.7 / 6.6 DS worse on `occlusion` at seeds 0 / 1 (README, session 36)
     replay: float = 1.0
     lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
+    # the rounds' loss.start_weight (None = the same as behaviour cloning's): the restarts weighed up once the
+    # planner has learned to see what it must wait for (README, session 41)
+    start_weight: float | None = None
     ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's
     # temporal ensembling (d2p_rl.imitation.ensemble); window 1 = its plans as predicted
 
@@ -224,6 +227,8 @@ class DaggerConfig:
         check_range("dagger.epochs", self.epochs, 1)
         check_range("dagger.replay", self.replay, 0.0, 1.0)
         check_range("dagger.lr_scale", self.lr_scale, 0.0)
+        if self.start_weight is not None:
+            check_range("dagger.start_weight", self.start_weight, 0.0)
 
 
 @dataclass
@@ -863,10 +868,12 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
 
 
 def _round_config(cfg: ImitateConfig) -> ImitateConfig:
-    """A DAgger round's training: ``dagger.epochs`` at ``optim.lr * dagger.lr_scale``, no stage 2."""
+    """A DAgger round's training: ``dagger.epochs`` at ``optim.lr * dagger.lr_scale``, the loss with
+    ``dagger.start_weight`` where given, no stage 2."""
     optim = replace(cfg.optim, lr=cfg.optim.lr * cfg.dagger.lr_scale,
                                 warmup_steps=min(cfg.optim.warmup_steps, 50))
-    return replace(cfg, epochs=cfg.dagger.epochs, max_steps=0, optim=optim,
+    loss = cfg.loss if cfg.dagger.start_weight is None else replace(cfg.loss, start_weight=cfg.dagger.start_weight)
+    return replace(cfg, epochs=cfg.dagger.epochs, max_steps=0, optim=optim, loss=loss,
                                stage2=StageTwoConfig(epochs=0))
 
 

@@ -34,3 +34,4 @@ dagger:
   mix: 0.3
   epochs: 2
   lr_scale: 0.3
+  start_weight: 4.0  # as default.yaml

@@ -139,11 +139,17 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     assert (tmp_path / "round_0" / "best.pt").stat().st_mtime_ns == mtime
     assert (tmp_path / "best.pt").is_file() and again["train_samples"] == summary["train_samples"]
     # --data given and RUN does not exist yet: the run creates it
-    # (with dagger.replay: each epoch of the round trains on all new samples and half of the earlier ones)
+    # (with dagger.replay: each epoch of the round trains on all new samples and half of the earlier ones;
+    # with dagger.start_weight the round's loss weighs the starts so, behaviour cloning's keeps loss.start_weight)
     fresh = tmp_path / "new" / "run"
     half = imitate(merge_config(ImitateConfig, {**base, "dagger": {"rounds": 1, "episodes": 1, "epochs": 1,
-                                                                   "replay": 0.5}}),
+                                                                   "replay": 0.5, "start_weight": 4.0}}),
                    out=fresh, data=tmp_path / "data")
+    assert load_checkpoint(fresh / "round_0" / "best.pt")["config"]["loss"]["start_weight"] == 1.0
+    assert load_checkpoint(fresh / "best.pt")["config"]["loss"]["start_weight"] == 4.0
+    assert load_checkpoint(tmp_path / "best.pt")["config"]["loss"]["start_weight"] == 1.0  # None: the loss's own
+    with pytest.raises(ValueError, match="dagger.start_weight"):
+        merge_config(ImitateConfig, {"dagger": {"start_weight": -1.0}})
     assert (fresh / "config.yaml").is_file() and (fresh / "round_0" / "best.pt").is_file()
     r0 = json.loads((fresh / "round_0" / "summary.json").read_text())
     n_new = half["train_samples"] - r0["train_samples"]

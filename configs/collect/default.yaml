@@ -10,9 +10,6 @@ env:
   n_vehicles: 3
   duration: 25.0
   vru_margin: 1.0  # [m] seen pedestrians and cyclists drawn 1 m larger: a 0.6 m pedestrian is 6-9 pixels, not one (README, sessions 34-35; the checkpoint records it)
-  # each route band drawn by its junction lane's right of way: the car that has it does not slow for the cars that
-  # must yield, which halves the crashes between connected vehicles (README, sessions 40-41; the checkpoint records it)
-  route_priority: 1.0
 latency_ms: [0, 200, 400, 600]
 packet_loss: [0.0, 0.2]
 pose_noise: [0.0, 0.6]

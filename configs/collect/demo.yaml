@@ -6,7 +6,6 @@ env:
   n_vehicles: 3
   duration: 20.0
   vru_margin: 1.0  # [m] as default.yaml: datasets drawn with different margins cannot train one planner
-  route_priority: 1.0  # as default.yaml: datasets drawn with different route priorities cannot train one planner
 latency_ms: [0, 200, 400]
 packet_loss: [0.0, 0.2]
 pose_noise: [0.0, 0.4]

@@ -14,7 +14,6 @@ scenarios: [ghost_pedestrian, vru_emerging, right_turn_vru, occluded_crossing]
 env:
   duration: 25.0  # [s]
   vru_margin: 1.0  # [m] as default.yaml: datasets drawn with different margins cannot train one planner
-  route_priority: 1.0  # as default.yaml: datasets drawn with different route priorities cannot train one planner
 contrast: expert_ego
 workers: 2
 perturb:

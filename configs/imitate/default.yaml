@@ -50,9 +50,3 @@ dagger:
   mix: 0.3
   epochs: 2
   lr_scale: 0.3
-  # the rounds weigh the starts from standstill (losses.starts) 4x on top of the keyframe weight: with the route
-  # drawn by its right of way (configs/collect/default.yaml) the cars that yield otherwise wait for each other and
-  # end blocked. Only in the rounds: with loss.start_weight=4 from the first epoch D2P ran into more of the hidden
-  # pedestrians (README, session 41, seed 0: `occlusion` 79.65 and 7.02 above `single` with it in the rounds,
-  # 75.84 / -0.24 with it throughout, 80.06 / +1.45 without)
-  start_weight: 4.0

@@ -34,4 +34,3 @@ dagger:
   mix: 0.3
   epochs: 2
   lr_scale: 0.3
-  start_weight: 4.0  # as default.yaml

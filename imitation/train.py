@@ -213,8 +213,9 @@ class DaggerConfig:
     # (28.6 min from nothing) but drove 7.7 / 6.6 DS worse on `occlusion` at seeds 0 / 1 (README, session 36)
     replay: float = 1.0
     lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
-    # the rounds' loss.start_weight (None = the same as behaviour cloning's): the restarts weighed up once the
-    # planner has learned to see what it must wait for (README, session 41)
+    # the rounds' loss.start_weight (None = the same as behaviour cloning's), to weigh the restarts up only once
+    # the planner has learned to see what it must wait for. 4 with route_priority=1: D2P - single on `occlusion`
+    # +7.02 / -3.43 at seeds 0 / 1, D2P's own planners crashing into each other (README, session 41); off by default
     start_weight: float | None = None
     ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's
     # temporal ensembling (d2p_rl.imitation.ensemble); window 1 = its plans as predicted

@@ -387,12 +387,12 @@ def test_route_priority_draws_the_route_band_at_its_junction_lane_priority():
         obs, _ = env.reset(seed=3)
         net = env.world.road.network
         for a, v in env.vehicles.items():
-            p = net.get_lane(v.route.lane_indices[1]).priority
+            p = net.get_lane(v.route.junction_lane).priority
             layer = obs[a]["bev"][-1, EGO["route"]]
             values = set(np.unique(layer).tolist())
             want = round(255 * (1 - w * (1 - (p + 1) / 4)))
             assert values == {0, want}, (a, w, p, values)
-            assert route_value(net, v.route.lane_indices[1], w) == want
+            assert route_value(net, v.route.junction_lane, w) == want
             layers[(a, w)] = layer > 0
             seen.add(p)
     for a in env.vehicles:

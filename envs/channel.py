@@ -5,14 +5,17 @@ cell >= 0.5 is sent, others arrive as zeros). A vehicle receives the message cap
 steps earlier, unless it is dropped (independently per vehicle and message with ``packet_loss``) or the
 vehicle is farther than ``comm_range``. The pose of the RSU in the ego frame, as the vehicle believes
 it, carries Gaussian noise: ``pose_noise`` m on x and y and ``pose_noise`` degrees on yaw (CoDriving's
-noise levels). Bytes are counted as the uint8 payload of the transmitted cells.
+noise levels). Bytes are counted as the uint8 payload of the transmitted cells. A broadcast may give some
+receivers their own copy of the frame (the env's ``plans`` layer leaves out the receiver's own plan); every copy
+is masked alike and counted once.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,6 +27,7 @@ class Message:
     step: int
     frame: np.ndarray  # uint8 (C, H, W), untransmitted cells zeroed
     nbytes: int
+    copies: dict[str, np.ndarray] = field(default_factory=dict)  # receiver -> its own frame, masked alike
 
 
 def apply_transmit_mask(frame: np.ndarray, mask: np.ndarray, threshold: float = 0.5) -> tuple[np.ndarray, int]:
@@ -61,11 +65,14 @@ class V2XChannel:
         self.last_nbytes = 0
         self.last_comm_rate = 0.0
 
-    def broadcast(self, step: int, frame: np.ndarray, mask: np.ndarray) -> int:
-        """The RSU sends ``frame`` (C, H, W) under ``mask`` (G, G); returns the bytes sent."""
+    def broadcast(self, step: int, frame: np.ndarray, mask: np.ndarray,
+                  copies: Mapping[str, np.ndarray] | None = None) -> int:
+        """The RSU sends ``frame`` (C, H, W) under ``mask`` (G, G), ``copies[r]`` instead of it to receiver ``r``;
+        returns the bytes sent."""
         sent_frame, n_cells = apply_transmit_mask(frame, mask)
+        sent_copies = {r: apply_transmit_mask(f, mask)[0] for r, f in (copies or {}).items()}
         nbytes = n_cells * self.cell_bytes
-        self._buffer.append(Message(step, sent_frame, nbytes))
+        self._buffer.append(Message(step, sent_frame, nbytes, sent_copies))
         self.total_bytes += nbytes
         self.last_nbytes = nbytes
         self.last_comm_rate = n_cells / self.mask_grid**2
@@ -77,7 +84,7 @@ class V2XChannel:
         msg = self._buffer[0] if self._buffer and self._buffer[0].step == wanted else None
         lost = self.rng.random() < self.cfg.packet_loss  # drawn every step: same stream whatever happens
         ok = msg is not None and msg.nbytes > 0 and not lost and distance <= self.cfg.comm_range
-        self.history[receiver].append(msg.frame if ok else self._zeros)
+        self.history[receiver].append(msg.copies.get(receiver, msg.frame) if ok else self._zeros)
         self.valid[receiver] = 1.0 if ok else 0.0
         self.received_bytes[receiver] = msg.nbytes if ok else 0
 

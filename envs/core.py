@@ -41,7 +41,7 @@ from d2p_rl.envs.world import (
     exit_for,
     pose_of,
 )
-from d2p_rl.geometry import relative_pose, world_to_frame
+from d2p_rl.geometry import frame_to_world, relative_pose, world_to_frame
 
 RSU_POSE = (0.0, 0.0, -np.pi / 2)  # world pose of the RSU: at the centre, its frame's forward is screen-up
 WAYPOINT_LIMIT = 60.0  # [m] bound of the waypoint action space (far beyond 2 s at any reachable speed)
@@ -98,6 +98,7 @@ class _Vehicle:
     follower: WaypointFollower
     history: deque
     plan: np.ndarray | None = None
+    plan_world: np.ndarray | None = None  # (T_FUTURE + 1, 2) the position it planned from, then its waypoints
     prev_ds: float = 0.0
     accel: float = 0.0
 
@@ -180,6 +181,7 @@ class V2XParallelEnv(ParallelEnv):
         for a in live:
             v = self.vehicles[a]
             v.plan = plans[a]
+            v.plan_world = np.vstack([v.ego.position, frame_to_world(plans[a], pose_of(v.ego))])
             v.follower.set_plan(plans[a], pose_of(v.ego))
         with self._timed("simulation"):
             self._simulate(live)
@@ -390,15 +392,38 @@ class V2XParallelEnv(ParallelEnv):
             frames = {a: self.rasterizer.ego_view(pose_of(self.vehicles[a].ego), objects,
                                                   index.get(id(self.vehicles[a].ego)),
                                                   self.vehicles[a].route_raster) for a in live}
+            copies = self._relay_plans(rsu_frame, live)
         for _ in range(S.T_HIST if first else 1):
             self.rsu_history.append(rsu_frame)
             for a in live:
                 self.vehicles[a].history.append(frames[a])
         with self._timed("channel"):
-            self.channel.broadcast(self.step_count, rsu_frame, mask)
+            self.channel.broadcast(self.step_count, rsu_frame, mask, copies)
             for a in live:
                 distance = float(np.linalg.norm(self.vehicles[a].ego.position - np.array(RSU_POSE[:2])))
                 self.channel.deliver(self.step_count, a, distance)
+
+    def _relay_plans(self, rsu_frame: np.ndarray, live: list[str]) -> dict[str, np.ndarray]:
+        """Draw the plans the live, uncrashed vehicles made this step into ``rsu_frame``'s ``plans`` layer (in
+        place: the RSU's own view) and return each live vehicle's copy of the frame, drawn without its own plan
+        (a planner reading back its previous action would learn to copy it). Nothing when plans are not shared."""
+        if not self.config.share_plans:
+            return {}
+        plans = {a: self.vehicles[a].plan_world for a in live
+                 if self.vehicles[a].plan_world is not None and not self.vehicles[a].ego.crashed}
+        if not plans:
+            return {}
+        layer = S.RSU_CHANNELS.index("plans")
+        names = list(plans)
+        drawn = self.rasterizer.plan_layers(RSU_POSE, [plans[a] for a in names], 0.5 * self.config.plan_width)
+        rsu_frame[layer] = drawn.max(axis=0)  # (H, W)
+        copies = {}
+        for a in live:
+            if a in plans:  # the others' plans only (the frame itself when its own plan is not drawn)
+                copies[a] = rsu_frame.copy()
+                others = [i for i, b in enumerate(names) if b != a]
+                copies[a][layer] = drawn[others].max(axis=0) if others else 0
+        return copies
 
     def _observe(self) -> dict[str, dict[str, np.ndarray]]:
         obs = {}

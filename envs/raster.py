@@ -66,6 +66,7 @@ __all__ = [
     "StaticMap",
     "decode_velocity",
     "encode_velocity",
+    "plan_band_values",
 ]
 
 Pose = tuple[float, float, float] | np.ndarray
@@ -99,6 +100,24 @@ def decode_velocity(code: np.ndarray | int) -> np.ndarray:
 
 
 GIVE_WAY_OFFSETS = (0.4, 1.6)  # [m] before the end of a minor approach lane: a double line across it
+
+
+def plan_band_values(points: np.ndarray, plan: np.ndarray, half_width: float) -> np.ndarray:
+    """uint8 ``(P,)``: for each of ``points`` ``(P, 2)``, how soon the polyline ``plan`` ``(K, 2)`` (evenly spaced
+    in time) comes within ``half_width`` of it: ``spaces.PLAN_NEAR`` at its first point falling linearly to
+    ``spaces.PLAN_FAR`` at its last, the earliest such point's value; 0 where it never does."""
+    p = np.asarray(plan, dtype=np.float64).reshape(-1, 2)
+    if len(p) == 1:
+        p = np.concatenate([p, p])
+    a, d = p[:-1], p[1:] - p[:-1]  # (M, 2) segment starts and directions
+    rel = points[:, None, :] - a[None]  # (P, M, 2)
+    dd = np.maximum((d * d).sum(axis=1), 1e-12)  # (M,)
+    u = np.clip((rel * d[None]).sum(axis=2) / dd, 0.0, 1.0)  # (P, M) position along each segment
+    dist2 = ((rel - u[..., None] * d[None]) ** 2).sum(axis=2)  # (P, M)
+    tau = (np.arange(len(a))[None] + u) / len(a)  # (P, M) 0 at the start, 1 at the end
+    value = spaces.PLAN_NEAR - (spaces.PLAN_NEAR - spaces.PLAN_FAR) * tau
+    value = np.where(dist2 <= half_width * half_width, value, 0.0).max(axis=1)  # (P,)
+    return np.rint(value).astype(np.uint8)
 
 
 def give_way_lines(network: RoadNetwork) -> list[np.ndarray]:
@@ -856,6 +875,8 @@ class Rasterizer:
                 row[:] = VELOCITY_ZERO
                 if len(scene.pix):
                     row[scene.pix] = v_code[:, 0 if name == "vx" else 1]
+            elif name == "plans":
+                pass  # not perceived: the env draws the plans it relays (Rasterizer.plan_layer)
             else:
                 raise ValueError(f"unknown channel {name!r}")
         return out.reshape(len(channels), height, width)
@@ -880,6 +901,26 @@ class Rasterizer:
             h = self._route_handle(route)
             route_px = self._lookup(h.values, scene.cells, h.shift, h.window.nx, h.window.ny)
         return self._paint(spaces.EGO_CHANNELS, tab, scene, pose, objects, route_px)
+
+    def plan_layers(self, pose: Pose, plans: Sequence[np.ndarray], half_width: float) -> np.ndarray:
+        """uint8 ``(len(plans), Hr, Wr)``: each of ``plans`` drawn on ``rsu_grid`` in the frame of ``pose`` (the
+        ``plans`` channel is the maximum over the plans a receiver is sent).
+
+        Each plan is a world polyline ``(K, 2)``, the vehicle's position when it planned followed by its
+        waypoints; a pixel takes the value of :func:`plan_band_values` (how soon the plan comes within
+        ``half_width`` [m] of it). Only the
+        pixels in the plan's bounding box (grown by ``half_width``) are tested.
+        """
+        tab = self._tables[self.rsu_grid]
+        out = np.zeros((len(plans), tab.shape[0] * tab.shape[1]), dtype=np.uint8)
+        xy = tab.cell_offsets * self.world_res  # (P, 2) pixel centres in the frame
+        for i, plan in enumerate(plans):
+            p = world_to_frame(np.asarray(plan, dtype=np.float64).reshape(-1, 2), pose)  # (K, 2)
+            lo, hi = p.min(axis=0) - half_width, p.max(axis=0) + half_width
+            near = np.flatnonzero(np.all((xy >= lo) & (xy <= hi), axis=1))
+            if len(near):
+                out[i, near] = plan_band_values(xy[near], p, half_width)
+        return out.reshape(len(plans), *tab.shape)
 
     def rsu_view(self, pose: Pose, objects: Objects) -> np.ndarray:
         """uint8 ``(len(RSU_CHANNELS), Hr, Wr)`` view on ``rsu_grid`` in the frame of ``pose``; the

@@ -129,6 +129,12 @@ def load_manifest(root: Path | str) -> dict:
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: format {manifest.get('format')!r} v{manifest.get('format_version')} is not "
                          f"{FORMAT!r} v{FORMAT_VERSION}")
+    frames = manifest.get("schema", {}).get("frames", {})
+    for key, channels, grid in (("bev", S.EGO_CHANNELS, S.EGO_GRID), ("rsu_bev", S.RSU_CHANNELS, S.RSU_GRID)):
+        want = [len(channels), *grid.shape]
+        if key in frames and list(frames[key][1]) != want:
+            raise ValueError(f"{path}: its {key} frames are {frames[key][1]} (channels, H, W); this version draws "
+                             f"{want} ({', '.join(channels)}): collect the dataset again")
     return manifest
 
 

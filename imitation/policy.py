@@ -22,7 +22,9 @@ E = TypeVar("E")
 
 # How the rasters a planner reads are drawn (the env keys that change observations, not the scene): recorded
 # in every planner checkpoint from its training data; checkpoints written before it was recorded drew them so.
-DEFAULT_OBSERVATION: dict[str, float] = {"vru_margin": 0.0, "route_priority": 0.0}  # [m], [0-1]
+# share_plans (1 = True) is the env's default, which datasets that do not set it were collected with (those older
+# than the `plans` channel have one RSU channel fewer and do not load).
+DEFAULT_OBSERVATION: dict[str, float] = {"vru_margin": 0.0, "route_priority": 0.0, "share_plans": 1.0}  # [m], [0-1]
 
 
 def observation_settings(ckpt: dict) -> dict[str, float]:
@@ -53,7 +55,7 @@ def drawn_for(env_config: E, observation: dict[str, float], what: str) -> E:
         return env_config
     print(f"{what} was trained on rasters drawn with " + ", ".join(f"env.{k}={v:g}" for k, v in observation.items())
           + "; the env draws them so")
-    return replace(env_config, **observation)
+    return replace(env_config, **{k: type(getattr(env_config, k))(v) for k, v in observation.items()})
 
 
 def planner_from_checkpoint(path: Path | str) -> tuple[torch.nn.Module, dict]:

@@ -37,7 +37,8 @@ def test_head_of_frozen_features_equals_planner_forward_after_training_the_head(
             p.add_(torch.randn_like(p) * 0.5)
     ref = planner(obs)
     out = split.head_from(feats)
-    torch.testing.assert_close(out.waypoints, ref.waypoints, atol=1e-5, rtol=1e-5)
+    # waypoints of up to ~10 m through two computation orders: float32 reassociation reaches ~2e-5 m
+    torch.testing.assert_close(out.waypoints, ref.waypoints, atol=1e-4, rtol=1e-5)
     assert out.router_logits.keys() == ref.router_logits.keys()
     for name in ref.router_logits:
         torch.testing.assert_close(out.router_logits[name], ref.router_logits[name], atol=1e-5, rtol=1e-5)

@@ -16,12 +16,12 @@ POLICY_DT = 0.2  # [s] between policy steps and between waypoints
 VELOCITY_SCALE = 16.0  # [m/s] speed mapped to the full uint8 range of a velocity channel
 
 EGO_CHANNELS = ("drivable", "lane_lines", "route", "vehicles", "vrus", "visibility", "vx", "vy")
-RSU_CHANNELS = ("drivable", "lane_lines", "vehicles", "vrus", "visibility", "vx", "vy", "plans")
-# `plans` (RSU only): the connected vehicles' plans, reported to the RSU each step and relayed with its frame
-# (env.share_plans); each plan is a vehicle-wide band along its waypoints, PLAN_NEAR where it starts fading to
-# PLAN_FAR at the last waypoint (so the band also tells how soon the vehicle gets there), 0 elsewhere. A vehicle's
-# copy never shows its own plan (it would read back its previous action).
-PLAN_NEAR, PLAN_FAR = 255, 128
+RSU_CHANNELS = ("drivable", "lane_lines", "vehicles", "vrus", "visibility", "vx", "vy", "intents")
+# `intents` (RSU only): where the connected vehicles say they are going, reported to the RSU each step and relayed
+# with its frame (env.intent: their routes' next metres, or their current plans); each is a vehicle-wide band along
+# a polyline, INTENT_NEAR where the vehicle is fading to INTENT_FAR at the polyline's end (so the band also tells how
+# soon it gets there), 0 elsewhere. A vehicle's copy never shows its own.
+INTENT_NEAR, INTENT_FAR = 255, 128
 
 # Vehicle view: 36 m ahead, 12 m behind, +-24 m sideways at 0.75 m/px -> 64 x 64.
 EGO_GRID = RasterGrid(x_min=-12.0, x_max=36.0, y_min=-24.0, y_max=24.0, res=0.75)

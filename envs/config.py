@@ -46,6 +46,9 @@ class RewardConfig:
     bandwidth: float = 0.0  # RSU only: cost per unit of comm_rate subtracted from the RSU's reward
 
 
+INTENTS = ("none", "plan", "route")  # env.intent: what the RSU relays of the connected vehicles
+
+
 @dataclass
 class EnvConfig:
     """The V2X intersection: agents, world, timing, scoring and rendering."""
@@ -65,10 +68,12 @@ class EnvConfig:
     # draws every route at 255; 1 at 255 * (p + 1) / (p_max + 1), p the priority of its junction lane (highway-env:
     # 3 major road straight or right, 2 major left, 1 minor straight or right, 0 minor left; raster.route_value)
     route_priority: float = 0.0
-    # the connected vehicles report their plans to the RSU every step, which relays them in its frame's `plans`
-    # layer (spaces.RSU_CHANNELS; each vehicle's copy without its own plan); False leaves the layer empty
-    share_plans: bool = True
-    plan_width: float = 2.0  # [m] width of a relayed plan's band (a car's)
+    # what the connected vehicles report to the RSU every step, which relays it in its frame's `intents` layer
+    # (spaces.RSU_CHANNELS; each vehicle's copy without its own): "route" the next `intent_horizon` metres of their
+    # routes, "plan" their current 2 s plans, "none" leaves the layer empty
+    intent: str = "route"
+    intent_horizon: float = 30.0  # [m] of route ahead of the vehicle (intent="route")
+    intent_width: float = 2.0  # [m] width of a relayed intent's band (a car's)
     target_distance: float = 10.0  # [m] the target point lies this far ahead along the route
     route_exit_length: float = 30.0  # [m] the route ends this far into the exit lane
     blocked_time: float = 8.0  # [s] no progress for this long ends the route (agent blocked)
@@ -91,8 +96,9 @@ class EnvConfig:
         check_range("env.n_rays", self.n_rays, 8)
         check_range("env.vru_margin", self.vru_margin, 0.0)
         check_range("env.route_priority", self.route_priority, 0.0, 1.0)
-        check_choice("env.share_plans", self.share_plans, [True, False])
-        check_range("env.plan_width", self.plan_width, 0.1)
+        check_choice("env.intent", self.intent, INTENTS)
+        check_range("env.intent_horizon", self.intent_horizon, 1.0)
+        check_range("env.intent_width", self.intent_width, 0.1)
         check_range("env.target_distance", self.target_distance, 0.5)
         check_range("env.blocked_time", self.blocked_time, 0.2)
         check_range("env.route_deviation", self.route_deviation, 0.5)

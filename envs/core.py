@@ -392,7 +392,7 @@ class V2XParallelEnv(ParallelEnv):
             frames = {a: self.rasterizer.ego_view(pose_of(self.vehicles[a].ego), objects,
                                                   index.get(id(self.vehicles[a].ego)),
                                                   self.vehicles[a].route_raster) for a in live}
-            copies = self._relay_plans(rsu_frame, live)
+            copies = self._relay_intents(rsu_frame, live)
         for _ in range(S.T_HIST if first else 1):
             self.rsu_history.append(rsu_frame)
             for a in live:
@@ -403,23 +403,32 @@ class V2XParallelEnv(ParallelEnv):
                 distance = float(np.linalg.norm(self.vehicles[a].ego.position - np.array(RSU_POSE[:2])))
                 self.channel.deliver(self.step_count, a, distance)
 
-    def _relay_plans(self, rsu_frame: np.ndarray, live: list[str]) -> dict[str, np.ndarray]:
-        """Draw the plans the live, uncrashed vehicles made this step into ``rsu_frame``'s ``plans`` layer (in
-        place: the RSU's own view) and return each live vehicle's copy of the frame, drawn without its own plan
-        (a planner reading back its previous action would learn to copy it). Nothing when plans are not shared."""
-        if not self.config.share_plans:
+    def _intent(self, v: _Vehicle) -> np.ndarray | None:
+        """The world polyline vehicle ``v`` reports (``env.intent``): from where it is along its route, or from where
+        it planned (a step ago) through its plan's waypoints; None before its first plan."""
+        cfg = self.config
+        if cfg.intent == "plan":
+            return v.plan_world
+        s = v.score.progress + np.linspace(0.0, cfg.intent_horizon, S.T_FUTURE + 1)  # (T_FUTURE + 1,) [m]
+        return np.vstack([v.ego.position, v.route.points_at(s)[1:]])
+
+    def _relay_intents(self, rsu_frame: np.ndarray, live: list[str]) -> dict[str, np.ndarray]:
+        """Draw the intents of the live, uncrashed vehicles into ``rsu_frame``'s ``intents`` layer (in place: the
+        RSU's own view) and return each live vehicle's copy of the frame, drawn without its own (a planner reading
+        back its previous plan would learn to copy it). Nothing when ``env.intent`` is "none"."""
+        if self.config.intent == "none":
             return {}
-        plans = {a: self.vehicles[a].plan_world for a in live
-                 if self.vehicles[a].plan_world is not None and not self.vehicles[a].ego.crashed}
-        if not plans:
+        intents = {a: self._intent(self.vehicles[a]) for a in live if not self.vehicles[a].ego.crashed}
+        intents = {a: p for a, p in intents.items() if p is not None}
+        if not intents:
             return {}
-        layer = S.RSU_CHANNELS.index("plans")
-        names = list(plans)
-        drawn = self.rasterizer.plan_layers(RSU_POSE, [plans[a] for a in names], 0.5 * self.config.plan_width)
+        layer = S.RSU_CHANNELS.index("intents")
+        names = list(intents)
+        drawn = self.rasterizer.intent_layers(RSU_POSE, [intents[a] for a in names], 0.5 * self.config.intent_width)
         rsu_frame[layer] = drawn.max(axis=0)  # (H, W)
         copies = {}
         for a in live:
-            if a in plans:  # the others' plans only (the frame itself when its own plan is not drawn)
+            if a in intents:  # the others' intents only (the frame itself when its own is not drawn)
                 copies[a] = rsu_frame.copy()
                 others = [i for i, b in enumerate(names) if b != a]
                 copies[a][layer] = drawn[others].max(axis=0) if others else 0

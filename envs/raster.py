@@ -66,7 +66,7 @@ __all__ = [
     "StaticMap",
     "decode_velocity",
     "encode_velocity",
-    "plan_band_values",
+    "band_values",
 ]
 
 Pose = tuple[float, float, float] | np.ndarray
@@ -102,10 +102,10 @@ def decode_velocity(code: np.ndarray | int) -> np.ndarray:
 GIVE_WAY_OFFSETS = (0.4, 1.6)  # [m] before the end of a minor approach lane: a double line across it
 
 
-def plan_band_values(points: np.ndarray, plan: np.ndarray, half_width: float) -> np.ndarray:
-    """uint8 ``(P,)``: for each of ``points`` ``(P, 2)``, how soon the polyline ``plan`` ``(K, 2)`` (evenly spaced
-    in time) comes within ``half_width`` of it: ``spaces.PLAN_NEAR`` at its first point falling linearly to
-    ``spaces.PLAN_FAR`` at its last, the earliest such point's value; 0 where it never does."""
+def band_values(points: np.ndarray, plan: np.ndarray, half_width: float) -> np.ndarray:
+    """uint8 ``(P,)``: for each of ``points`` ``(P, 2)``, how soon the polyline ``plan`` ``(K, 2)`` (vertices evenly
+    spaced in time or distance) comes within ``half_width`` of it: ``spaces.INTENT_NEAR`` at its first point falling
+    linearly to ``spaces.INTENT_FAR`` at its last, the earliest such point's value; 0 where it never does."""
     p = np.asarray(plan, dtype=np.float64).reshape(-1, 2)
     if len(p) == 1:
         p = np.concatenate([p, p])
@@ -115,7 +115,7 @@ def plan_band_values(points: np.ndarray, plan: np.ndarray, half_width: float) ->
     u = np.clip((rel * d[None]).sum(axis=2) / dd, 0.0, 1.0)  # (P, M) position along each segment
     dist2 = ((rel - u[..., None] * d[None]) ** 2).sum(axis=2)  # (P, M)
     tau = (np.arange(len(a))[None] + u) / len(a)  # (P, M) 0 at the start, 1 at the end
-    value = spaces.PLAN_NEAR - (spaces.PLAN_NEAR - spaces.PLAN_FAR) * tau
+    value = spaces.INTENT_NEAR - (spaces.INTENT_NEAR - spaces.INTENT_FAR) * tau
     value = np.where(dist2 <= half_width * half_width, value, 0.0).max(axis=1)  # (P,)
     return np.rint(value).astype(np.uint8)
 
@@ -875,8 +875,8 @@ class Rasterizer:
                 row[:] = VELOCITY_ZERO
                 if len(scene.pix):
                     row[scene.pix] = v_code[:, 0 if name == "vx" else 1]
-            elif name == "plans":
-                pass  # not perceived: the env draws the plans it relays (Rasterizer.plan_layer)
+            elif name == "intents":
+                pass  # not perceived: the env draws the intents it relays (Rasterizer.intent_layers)
             else:
                 raise ValueError(f"unknown channel {name!r}")
         return out.reshape(len(channels), height, width)
@@ -902,12 +902,12 @@ class Rasterizer:
             route_px = self._lookup(h.values, scene.cells, h.shift, h.window.nx, h.window.ny)
         return self._paint(spaces.EGO_CHANNELS, tab, scene, pose, objects, route_px)
 
-    def plan_layers(self, pose: Pose, plans: Sequence[np.ndarray], half_width: float) -> np.ndarray:
+    def intent_layers(self, pose: Pose, plans: Sequence[np.ndarray], half_width: float) -> np.ndarray:
         """uint8 ``(len(plans), Hr, Wr)``: each of ``plans`` drawn on ``rsu_grid`` in the frame of ``pose`` (the
-        ``plans`` channel is the maximum over the plans a receiver is sent).
+        ``intents`` channel is the maximum over the intents a receiver is sent).
 
-        Each plan is a world polyline ``(K, 2)``, the vehicle's position when it planned followed by its
-        waypoints; a pixel takes the value of :func:`plan_band_values` (how soon the plan comes within
+        Each is a world polyline ``(K, 2)`` from the vehicle's position (its plan's waypoints, or points along
+        its route); a pixel takes the value of :func:`band_values` (how soon the polyline comes within
         ``half_width`` [m] of it). Only the
         pixels in the plan's bounding box (grown by ``half_width``) are tested.
         """
@@ -919,7 +919,7 @@ class Rasterizer:
             lo, hi = p.min(axis=0) - half_width, p.max(axis=0) + half_width
             near = np.flatnonzero(np.all((xy >= lo) & (xy <= hi), axis=1))
             if len(near):
-                out[i, near] = plan_band_values(xy[near], p, half_width)
+                out[i, near] = band_values(xy[near], p, half_width)
         return out.reshape(len(plans), *tab.shape)
 
     def rsu_view(self, pose: Pose, objects: Objects) -> np.ndarray:

@@ -148,7 +148,7 @@ def raster_panel(frame: np.ndarray, channels: tuple[str, ...], size: int) -> np.
     rgb = np.zeros((*frame.shape[1:], 3), np.uint8)
     rgb[layer("drivable")] = COLORS["road"]
     rgb[layer("route")] = (40, 110, 60)
-    rgb[layer("plans")] = (150, 110, 40)
+    rgb[layer("intents")] = (150, 110, 40)
     rgb[layer("lane_lines")] = COLORS["line"]
     rgb[layer("vehicles")] = COLORS["ego"]
     rgb[layer("vrus")] = COLORS["pedestrian"]

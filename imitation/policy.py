@@ -22,40 +22,53 @@ E = TypeVar("E")
 
 # How the rasters a planner reads are drawn (the env keys that change observations, not the scene): recorded
 # in every planner checkpoint from its training data; checkpoints written before it was recorded drew them so.
-# share_plans (1 = True) is the env's default, which datasets that do not set it were collected with (those older
-# than the `plans` channel have one RSU channel fewer and do not load).
-DEFAULT_OBSERVATION: dict[str, float] = {"vru_margin": 0.0, "route_priority": 0.0, "share_plans": 1.0}  # [m], [0-1]
+# intent is the env's default, which datasets that do not set it were collected with (those older than the
+# `intents` channel have one RSU channel fewer and do not load).
+DEFAULT_OBSERVATION: dict[str, float | str] = {"vru_margin": 0.0, "route_priority": 0.0,  # [m], [0-1]
+                                               "intent": "route"}
 
 
-def observation_settings(ckpt: dict) -> dict[str, float]:
+def observation_value(key: str, value: object) -> float | str:
+    """``value`` of observation setting ``key`` as its ``DEFAULT_OBSERVATION`` type (floats for sizes, names)."""
+    return type(DEFAULT_OBSERVATION[key])(value)
+
+
+def format_observation(value: float | str) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def observation_settings(ckpt: dict) -> dict[str, float | str]:
     """The env settings a checkpoint's planner was trained to read (``DEFAULT_OBSERVATION`` keys)."""
-    return {**DEFAULT_OBSERVATION, **{k: float(v) for k, v in ckpt.get("observation", {}).items()}}
+    return {**DEFAULT_OBSERVATION, **{k: observation_value(k, v) for k, v in ckpt.get("observation", {}).items()}}
 
 
-def _mismatch(observation: dict[str, float], env_config) -> dict[str, float]:
+def _mismatch(observation: dict[str, float | str], env_config) -> dict[str, float | str]:
     """The keys of ``observation`` that ``env_config`` draws otherwise, with the env's value."""
-    return {k: float(getattr(env_config, k)) for k, want in observation.items()
-            if abs(float(getattr(env_config, k)) - want) > 1e-9}
+    def differs(have: float | str, want: float | str) -> bool:
+        return abs(have - want) > 1e-9 if isinstance(want, float) else have != want
+    have = {k: observation_value(k, getattr(env_config, k)) for k in observation}
+    return {k: have[k] for k, want in observation.items() if differs(have[k], want)}
 
 
-def check_observation(observation: dict[str, float], env_config, what: str) -> None:
+def check_observation(observation: dict[str, float | str], env_config, what: str) -> None:
     """Raise when ``env_config`` draws rasters other than those ``observation`` describes: a planner trained
     on pedestrians drawn 2.6 m wide would read a 0.6 m one as nothing."""
     bad = _mismatch(observation, env_config)
     if bad:
         key, have = next(iter(bad.items()))
-        raise ValueError(f"{what} was trained on rasters drawn with env.{key}={observation[key]:g}; this env draws "
-                         f"env.{key}={have:g} (pass env.{key}={observation[key]:g})")
+        want = format_observation(observation[key])
+        raise ValueError(f"{what} was trained on rasters drawn with env.{key}={want}; this env draws "
+                         f"env.{key}={format_observation(have)} (pass env.{key}={want})")
 
 
-def drawn_for(env_config: E, observation: dict[str, float], what: str) -> E:
+def drawn_for(env_config: E, observation: dict[str, float | str], what: str) -> E:
     """``env_config`` drawing the rasters as ``observation`` says (the env a planner trained on them must drive
     in); says so on stdout when that changes a setting."""
     if not _mismatch(observation, env_config):
         return env_config
-    print(f"{what} was trained on rasters drawn with " + ", ".join(f"env.{k}={v:g}" for k, v in observation.items())
-          + "; the env draws them so")
-    return replace(env_config, **{k: type(getattr(env_config, k))(v) for k, v in observation.items()})
+    print(f"{what} was trained on rasters drawn with "
+          + ", ".join(f"env.{k}={format_observation(v)}" for k, v in observation.items()) + "; the env draws them so")
+    return replace(env_config, **observation)
 
 
 def planner_from_checkpoint(path: Path | str) -> tuple[torch.nn.Module, dict]:
@@ -80,7 +93,7 @@ class PlannerPolicy:
     when ``ensemble`` is enabled)."""
 
     def __init__(self, planner: torch.nn.Module, device: torch.device | str = "cpu",
-                 ensemble: EnsembleConfig | None = None, observation: dict[str, float] | None = None,
+                 ensemble: EnsembleConfig | None = None, observation: dict[str, float | str] | None = None,
                  name: str = "the planner") -> None:
         self.planner = planner.to(device).eval()
         self.device = device

@@ -76,7 +76,7 @@ from d2p_rl.imitation.losses import (
     starts,
     waypoint_l1,
 )
-from d2p_rl.imitation.policy import DEFAULT_OBSERVATION
+from d2p_rl.imitation.policy import DEFAULT_OBSERVATION, format_observation, observation_value
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig, load_planner_config
 from d2p_rl.model.fusion import rsu_link
@@ -790,7 +790,7 @@ def _rng_state() -> dict:
 def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig, opt, sched, step: int,
                      epoch: int, stage: int, best_ade: float, centres: torch.Tensor, scale: torch.Tensor,
                      scenario_names: list[str], ema: WeightAverage | None = None, averaged: bool = False,
-                     observation: dict[str, float] | None = None) -> dict:
+                     observation: dict[str, float | str] | None = None) -> dict:
     """The checkpoint payload. With a weight average ``ema`` it is stored as ``ema``; ``averaged`` puts it in
     ``model`` too (``best.pt``: what drives), otherwise ``model`` holds the live weights (``last.pt``: resumable).
     ``observation`` holds how the training data's rasters were drawn (``imitation.policy.observation_settings``), so
@@ -806,15 +806,15 @@ def build_checkpoint(planner: nn.Module, mcfg: PlannerConfig, cfg: ImitateConfig
     return payload
 
 
-def dataset_observation(parts: Sequence[ExpertDataset]) -> dict[str, float]:
+def dataset_observation(parts: Sequence[ExpertDataset]) -> dict[str, float | str]:
     """How the rasters of ``parts`` were drawn (the ``DEFAULT_OBSERVATION`` keys of their collect config's ``env``);
     datasets drawn differently cannot train one planner (the same road user would look two ways)."""
-    drawn = {str(d.root): {k: float(d.manifest.get("config", {}).get("env", {}).get(k, v))
+    drawn = {str(d.root): {k: observation_value(k, d.manifest.get("config", {}).get("env", {}).get(k, v))
                            for k, v in DEFAULT_OBSERVATION.items()} for d in parts}
     for key in DEFAULT_OBSERVATION:
         if len({o[key] for o in drawn.values()}) > 1:
             raise ConfigError(f"the datasets draw their rasters with different env.{key} ("
-                              + ", ".join(f"{r}: {o[key]:g}" for r, o in drawn.items())
+                              + ", ".join(f"{r}: {format_observation(o[key])}" for r, o in drawn.items())
                               + f"); collect them with one value (pass data_overrides=['env.{key}=...'] to imitate "
                               "so that its DAgger rounds match)")
     return next(iter(drawn.values()))

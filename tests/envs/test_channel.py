@@ -12,8 +12,8 @@ from d2p_rl.envs.config import ChannelConfig
 
 
 def _run(channel, steps=12, mask=None, seed=0):
-    # no plans: each vehicle's copy of the frame would lack its own (tests/envs/test_plans.py)
-    env = parallel_env(n_vehicles=2, scenario="dense_traffic", channel=channel, share_plans=False)
+    # no intents: each vehicle's copy of the frame would lack its own (tests/envs/test_intents.py)
+    env = parallel_env(n_vehicles=2, scenario="dense_traffic", channel=channel, intent="none")
     obs, _ = env.reset(seed=seed)
     policy = POLICIES["route"]()
     own, got, infos_seq = [env.rsu_history[-1].copy()], [obs], []

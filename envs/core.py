@@ -27,7 +27,7 @@ from d2p_rl.config import merge_config
 from d2p_rl.envs.channel import V2XChannel
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FollowerConfig, WaypointFollower
-from d2p_rl.envs.raster import Objects, Rasterizer, StaticMap, route_value
+from d2p_rl.envs.raster import ON, Objects, Rasterizer, StaticMap, route_value
 from d2p_rl.envs.scenarios import SCENARIOS, ScenarioSpec
 from d2p_rl.envs.scoring import STATUS, RouteScore
 from d2p_rl.envs.world import (
@@ -99,6 +99,7 @@ class _Vehicle:
     history: deque
     plan: np.ndarray | None = None
     plan_world: np.ndarray | None = None  # (T_FUTURE + 1, 2) the position it planned from, then its waypoints
+    route_value: int = 255  # its route band's pixel value (raster.route_value: the right of way, env.route_priority)
     prev_ds: float = 0.0
     accel: float = 0.0
 
@@ -270,9 +271,10 @@ class V2XParallelEnv(ParallelEnv):
             score = RouteScore(route.polyline, route.cumlen, cfg.blocked_time, cfg.blocked_speed,
                                cfg.route_deviation)
             follower = WaypointFollower(self.follower_config, world.sim_dt)
-            band = self.rasterizer.prepare_route(route.polyline,
-                                                 value=route_value(net, route.junction_lane, cfg.route_priority))
-            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST))
+            value = route_value(net, route.junction_lane, cfg.route_priority)
+            band = self.rasterizer.prepare_route(route.polyline, value=value)
+            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST),
+                                           route_value=value)
         for car in spec.parked:
             world.add_parked(car.position, car.heading)
         self._pending_cars = sorted(spec.cars, key=lambda c: c.time)
@@ -415,7 +417,9 @@ class V2XParallelEnv(ParallelEnv):
     def _relay_intents(self, rsu_frame: np.ndarray, live: list[str]) -> dict[str, np.ndarray]:
         """Draw the intents of the live, uncrashed vehicles into ``rsu_frame``'s ``intents`` layer (in place: the
         RSU's own view) and return each live vehicle's copy of the frame, drawn without its own (a planner reading
-        back its previous plan would learn to copy it). Nothing when ``env.intent`` is "none"."""
+        back its previous plan would learn to copy it). Nothing when ``env.intent`` is "none". Each band is dimmed
+        as the vehicle's route band (by ``route_value / 255``): with ``env.route_priority`` > 0 a vehicle sees the
+        right of way of the others' routes as of its own."""
         if self.config.intent == "none":
             return {}
         intents = {a: self._intent(self.vehicles[a]) for a in live if not self.vehicles[a].ego.crashed}
@@ -424,7 +428,8 @@ class V2XParallelEnv(ParallelEnv):
             return {}
         layer = S.RSU_CHANNELS.index("intents")
         names = list(intents)
-        drawn = self.rasterizer.intent_layers(RSU_POSE, [intents[a] for a in names], 0.5 * self.config.intent_width)
+        drawn = self.rasterizer.intent_layers(RSU_POSE, [intents[a] for a in names], 0.5 * self.config.intent_width,
+                                              [self.vehicles[a].route_value / ON for a in names])
         rsu_frame[layer] = drawn.max(axis=0)  # (H, W)
         copies = {}
         for a in live:

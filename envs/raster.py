@@ -902,13 +902,14 @@ class Rasterizer:
             route_px = self._lookup(h.values, scene.cells, h.shift, h.window.nx, h.window.ny)
         return self._paint(spaces.EGO_CHANNELS, tab, scene, pose, objects, route_px)
 
-    def intent_layers(self, pose: Pose, plans: Sequence[np.ndarray], half_width: float) -> np.ndarray:
+    def intent_layers(self, pose: Pose, plans: Sequence[np.ndarray], half_width: float,
+                      scales: Sequence[float] | None = None) -> np.ndarray:
         """uint8 ``(len(plans), Hr, Wr)``: each of ``plans`` drawn on ``rsu_grid`` in the frame of ``pose`` (the
         ``intents`` channel is the maximum over the intents a receiver is sent).
 
         Each is a world polyline ``(K, 2)`` from the vehicle's position (its plan's waypoints, or points along
         its route); a pixel takes the value of :func:`band_values` (how soon the polyline comes within
-        ``half_width`` [m] of it). Only the
+        ``half_width`` [m] of it), times ``scales[i]`` (0-1, default 1) for polyline ``i``. Only the
         pixels in the plan's bounding box (grown by ``half_width``) are tested.
         """
         tab = self._tables[self.rsu_grid]
@@ -919,7 +920,8 @@ class Rasterizer:
             lo, hi = p.min(axis=0) - half_width, p.max(axis=0) + half_width
             near = np.flatnonzero(np.all((xy >= lo) & (xy <= hi), axis=1))
             if len(near):
-                out[i, near] = band_values(xy[near], p, half_width)
+                values = band_values(xy[near], p, half_width)
+                out[i, near] = values if scales is None else np.rint(values * float(scales[i])).astype(np.uint8)
         return out.reshape(len(plans), *tab.shape)
 
     def rsu_view(self, pose: Pose, objects: Objects) -> np.ndarray:

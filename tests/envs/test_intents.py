@@ -104,3 +104,17 @@ def test_a_dataset_drawn_with_other_channels_is_refused(tmp_path):
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match=r"rsu_bev frames are .*collect the dataset again"):
         load_manifest(tmp_path)
+
+
+def test_with_route_priority_each_band_is_dimmed_like_its_route_band():
+    env = parallel_env(n_vehicles=3, scenario="unprotected_left", route_priority=1.0,
+                       channel=ChannelConfig(latency_ms=0, packet_loss=0.0))
+    obs, _ = env.reset(seed=5)
+    values = [env.vehicles[a].route_value for a in env.vehicle_agents]
+    assert len(set(values)) > 1  # the three approaches do not share one right of way
+    polylines = [env._intent(env.vehicles[a]) for a in env.vehicle_agents]
+    full = env.rasterizer.intent_layers(RSU_POSE, polylines, 1.0)
+    drawn = env.rasterizer.intent_layers(RSU_POSE, polylines, 1.0, [v / 255 for v in values])
+    assert all(layer.any() for layer in drawn)
+    np.testing.assert_array_equal(drawn, np.rint(full * np.array(values)[:, None, None] / 255).astype(np.uint8))
+    np.testing.assert_array_equal(obs["rsu_0"]["bev"][-1, INTENTS], drawn.max(axis=0))

@@ -70,8 +70,9 @@ class EnvConfig:
     route_priority: float = 0.0
     # what the connected vehicles report to the RSU every step, which relays it in its frame's `intents` layer
     # (spaces.RSU_CHANNELS; each vehicle's copy without its own): "route" the next `intent_horizon` metres of their
-    # routes, "plan" their current 2 s plans, "none" leaves the layer empty
-    intent: str = "route"
+    # routes, "plan" their current 2 s plans, "none" leaves the layer empty (the default: neither helped the imitation
+    # recipe at seed 0, README session 42)
+    intent: str = "none"
     intent_horizon: float = 30.0  # [m] of route ahead of the vehicle (intent="route")
     intent_width: float = 2.0  # [m] width of a relayed intent's band (a car's)
     target_distance: float = 10.0  # [m] the target point lies this far ahead along the route

@@ -25,7 +25,7 @@ E = TypeVar("E")
 # intent is the env's default, which datasets that do not set it were collected with (those older than the
 # `intents` channel have one RSU channel fewer and do not load).
 DEFAULT_OBSERVATION: dict[str, float | str] = {"vru_margin": 0.0, "route_priority": 0.0,  # [m], [0-1]
-                                               "intent": "route"}
+                                               "intent": "none", "intent_horizon": 30.0, "intent_width": 2.0}  # [m]
 
 
 def observation_value(key: str, value: object) -> float | str:

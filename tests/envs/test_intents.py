@@ -107,7 +107,7 @@ def test_a_dataset_drawn_with_other_channels_is_refused(tmp_path):
 
 
 def test_with_route_priority_each_band_is_dimmed_like_its_route_band():
-    env = parallel_env(n_vehicles=3, scenario="unprotected_left", route_priority=1.0,
+    env = parallel_env(n_vehicles=3, scenario="unprotected_left", route_priority=1.0, intent="route",
                        channel=ChannelConfig(latency_ms=0, packet_loss=0.0))
     obs, _ = env.reset(seed=5)
     values = [env.vehicles[a].route_value for a in env.vehicle_agents]

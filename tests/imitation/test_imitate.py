@@ -610,8 +610,8 @@ def test_checkpoint_records_how_its_rasters_were_drawn_and_the_env_must_draw_the
     imitate(_cfg(max_steps=1), out=tmp_path / "run", data=grown)
     for name in ("best.pt", "last.pt"):
         assert observation_settings(load_checkpoint(tmp_path / "run" / name)) == {
-            "vru_margin": 1.0, "route_priority": 0.0, "intent": "route"}
-    before = {"vru_margin": 0.0, "route_priority": 0.0, "intent": "route"}
+            "vru_margin": 1.0, "route_priority": 0.0, "intent": "none", "intent_horizon": 30.0, "intent_width": 2.0}
+    before = {"vru_margin": 0.0, "route_priority": 0.0, "intent": "none", "intent_horizon": 30.0, "intent_width": 2.0}
     assert observation_settings({}) == before  # from before they were recorded
     assert observation_settings({"observation": {"vru_margin": 1.0}}) == {**before, "vru_margin": 1.0}
     # a planner never drives rasters drawn otherwise than those it was trained on

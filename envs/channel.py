@@ -6,8 +6,8 @@ steps earlier, unless it is dropped (independently per vehicle and message with 
 vehicle is farther than ``comm_range``. The pose of the RSU in the ego frame, as the vehicle believes
 it, carries Gaussian noise: ``pose_noise`` m on x and y and ``pose_noise`` degrees on yaw (CoDriving's
 noise levels). Bytes are counted as the uint8 payload of the transmitted cells. A broadcast may give some
-receivers their own copy of the frame (the env's ``plans`` layer leaves out the receiver's own plan); every copy
-is masked alike and counted once.
+receivers their own copy of the frame (the env's ``intents`` layer leaves out the receiver's own intent); every
+copy is masked alike and counted once.
 """
 
 from __future__ import annotations

@@ -64,9 +64,9 @@ __all__ = [
     "Rasterizer",
     "RouteRaster",
     "StaticMap",
+    "band_values",
     "decode_velocity",
     "encode_velocity",
-    "band_values",
 ]
 
 Pose = tuple[float, float, float] | np.ndarray
@@ -102,11 +102,11 @@ def decode_velocity(code: np.ndarray | int) -> np.ndarray:
 GIVE_WAY_OFFSETS = (0.4, 1.6)  # [m] before the end of a minor approach lane: a double line across it
 
 
-def band_values(points: np.ndarray, plan: np.ndarray, half_width: float) -> np.ndarray:
-    """uint8 ``(P,)``: for each of ``points`` ``(P, 2)``, how soon the polyline ``plan`` ``(K, 2)`` (vertices evenly
+def band_values(points: np.ndarray, polyline: np.ndarray, half_width: float) -> np.ndarray:
+    """uint8 ``(P,)``: for each of ``points`` ``(P, 2)``, how soon ``polyline`` ``(K, 2)`` (vertices evenly
     spaced in time or distance) comes within ``half_width`` of it: ``spaces.INTENT_NEAR`` at its first point falling
     linearly to ``spaces.INTENT_FAR`` at its last, the earliest such point's value; 0 where it never does."""
-    p = np.asarray(plan, dtype=np.float64).reshape(-1, 2)
+    p = np.asarray(polyline, dtype=np.float64).reshape(-1, 2)
     if len(p) == 1:
         p = np.concatenate([p, p])
     a, d = p[:-1], p[1:] - p[:-1]  # (M, 2) segment starts and directions
@@ -902,27 +902,27 @@ class Rasterizer:
             route_px = self._lookup(h.values, scene.cells, h.shift, h.window.nx, h.window.ny)
         return self._paint(spaces.EGO_CHANNELS, tab, scene, pose, objects, route_px)
 
-    def intent_layers(self, pose: Pose, plans: Sequence[np.ndarray], half_width: float,
+    def intent_layers(self, pose: Pose, polylines: Sequence[np.ndarray], half_width: float,
                       scales: Sequence[float] | None = None) -> np.ndarray:
-        """uint8 ``(len(plans), Hr, Wr)``: each of ``plans`` drawn on ``rsu_grid`` in the frame of ``pose`` (the
+        """uint8 ``(len(polylines), Hr, Wr)``: each of ``polylines`` drawn on ``rsu_grid`` in the frame of ``pose`` (the
         ``intents`` channel is the maximum over the intents a receiver is sent).
 
         Each is a world polyline ``(K, 2)`` from the vehicle's position (its plan's waypoints, or points along
         its route); a pixel takes the value of :func:`band_values` (how soon the polyline comes within
         ``half_width`` [m] of it), times ``scales[i]`` (0-1, default 1) for polyline ``i``. Only the
-        pixels in the plan's bounding box (grown by ``half_width``) are tested.
+        pixels in the polyline's bounding box (grown by ``half_width``) are tested.
         """
         tab = self._tables[self.rsu_grid]
-        out = np.zeros((len(plans), tab.shape[0] * tab.shape[1]), dtype=np.uint8)
+        out = np.zeros((len(polylines), tab.shape[0] * tab.shape[1]), dtype=np.uint8)
         xy = tab.cell_offsets * self.world_res  # (P, 2) pixel centres in the frame
-        for i, plan in enumerate(plans):
-            p = world_to_frame(np.asarray(plan, dtype=np.float64).reshape(-1, 2), pose)  # (K, 2)
+        for i, line in enumerate(polylines):
+            p = world_to_frame(np.asarray(line, dtype=np.float64).reshape(-1, 2), pose)  # (K, 2)
             lo, hi = p.min(axis=0) - half_width, p.max(axis=0) + half_width
             near = np.flatnonzero(np.all((xy >= lo) & (xy <= hi), axis=1))
             if len(near):
                 values = band_values(xy[near], p, half_width)
                 out[i, near] = values if scales is None else np.rint(values * float(scales[i])).astype(np.uint8)
-        return out.reshape(len(plans), *tab.shape)
+        return out.reshape(len(polylines), *tab.shape)  # (N, H, W)
 
     def rsu_view(self, pose: Pose, objects: Objects) -> np.ndarray:
         """uint8 ``(len(RSU_CHANNELS), Hr, Wr)`` view on ``rsu_grid`` in the frame of ``pose``; the

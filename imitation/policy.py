@@ -34,6 +34,7 @@ def observation_value(key: str, value: object) -> float | str:
 
 
 def format_observation(value: float | str) -> str:
+    """An observation setting as a config override reads it (``1`` for 1.0, names as they are)."""
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 

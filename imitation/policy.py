@@ -12,7 +12,7 @@ import torch
 
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import load_checkpoint, load_state_strict
-from d2p_rl.config import merge_config
+from d2p_rl.config import CheckpointError, merge_config
 from d2p_rl.envs.world import pose_of
 from d2p_rl.imitation.ensemble import EnsembleConfig, PlanEnsemble
 from d2p_rl.model import build_planner
@@ -40,6 +40,10 @@ def format_observation(value: float | str) -> str:
 
 def observation_settings(ckpt: dict) -> dict[str, float | str]:
     """The env settings a checkpoint's planner was trained to read (``DEFAULT_OBSERVATION`` keys)."""
+    unknown = sorted(set(ckpt.get("observation", {})) - set(DEFAULT_OBSERVATION))
+    if unknown:
+        raise CheckpointError(f"the checkpoint's planner was trained on rasters drawn with {', '.join(unknown)}, which "
+                              f"this version does not draw (it knows {', '.join(DEFAULT_OBSERVATION)})")
     return {**DEFAULT_OBSERVATION, **{k: observation_value(k, v) for k, v in ckpt.get("observation", {}).items()}}
 
 

@@ -614,6 +614,8 @@ def test_checkpoint_records_how_its_rasters_were_drawn_and_the_env_must_draw_the
     before = {"vru_margin": 0.0, "route_priority": 0.0, "intent": "none", "intent_horizon": 30.0, "intent_width": 2.0}
     assert observation_settings({}) == before  # from before they were recorded
     assert observation_settings({"observation": {"vru_margin": 1.0}}) == {**before, "vru_margin": 1.0}
+    with pytest.raises(ValueError, match="drawn with share_plans, which this version does not draw"):
+        observation_settings({"observation": {"share_plans": 1.0}})
     # a planner never drives rasters drawn otherwise than those it was trained on
     policy = PlannerPolicy.from_checkpoint(tmp_path / "run" / "best.pt")
     with pytest.raises(ValueError, match=r"env.vru_margin=1; this env draws env.vru_margin=0"):

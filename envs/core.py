@@ -99,7 +99,7 @@ class _Vehicle:
     history: deque
     plan: np.ndarray | None = None
     plan_world: np.ndarray | None = None  # (T_FUTURE + 1, 2) the position it planned from, then its waypoints
-    route_value: int = 255  # its route band's pixel value (raster.route_value: the right of way, env.route_priority)
+    route_value: int = ON  # its route band's pixel value (raster.route_value: the right of way, env.route_priority)
     prev_ds: float = 0.0
     accel: float = 0.0
 

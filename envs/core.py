@@ -182,7 +182,8 @@ class V2XParallelEnv(ParallelEnv):
         for a in live:
             v = self.vehicles[a]
             v.plan = plans[a]
-            v.plan_world = np.vstack([v.ego.position, frame_to_world(plans[a], pose_of(v.ego))])
+            if self.config.intent == "plan":
+                v.plan_world = np.vstack([v.ego.position, frame_to_world(plans[a], pose_of(v.ego))])
             v.follower.set_plan(plans[a], pose_of(v.ego))
         with self._timed("simulation"):
             self._simulate(live)
@@ -389,12 +390,13 @@ class V2XParallelEnv(ParallelEnv):
         with self._timed("rasterisation"):
             objects, vs = self._objects()
             index = {id(o): i for i, o in enumerate(vs)}
-            rsu_frame = self.rasterizer.rsu_view(RSU_POSE, objects)
             live = [a for a in self.vehicle_agents if a in self.agents]
+            names, drawn = self._intent_layers(live)
+            rsu_frame = self.rasterizer.rsu_view(RSU_POSE, objects, drawn.max(axis=0) if names else None)
             frames = {a: self.rasterizer.ego_view(pose_of(self.vehicles[a].ego), objects,
                                                   index.get(id(self.vehicles[a].ego)),
                                                   self.vehicles[a].route_raster) for a in live}
-            copies = self._relay_intents(rsu_frame, live)
+            copies = self._own_copies(rsu_frame, names, drawn)
         for _ in range(S.T_HIST if first else 1):
             self.rsu_history.append(rsu_frame)
             for a in live:
@@ -414,29 +416,28 @@ class V2XParallelEnv(ParallelEnv):
         s = v.score.progress + np.linspace(0.0, cfg.intent_horizon, S.T_FUTURE + 1)  # (T_FUTURE + 1,) [m]
         return np.vstack([v.ego.position, v.route.points_at(s)[1:]])
 
-    def _relay_intents(self, rsu_frame: np.ndarray, live: list[str]) -> dict[str, np.ndarray]:
-        """Draw the intents of the live, uncrashed vehicles into ``rsu_frame``'s ``intents`` layer (in place: the
-        RSU's own view) and return each live vehicle's copy of the frame, drawn without its own (a planner reading
-        back its previous plan would learn to copy it). Nothing when ``env.intent`` is "none". Each band is dimmed
-        as the vehicle's route band (by ``route_value / 255``): with ``env.route_priority`` > 0 a vehicle sees the
-        right of way of the others' routes as of its own."""
+    def _intent_layers(self, live: list[str]) -> tuple[list[str], np.ndarray]:
+        """The live, uncrashed vehicles that report an intent (``env.intent``; none for "none") and their bands
+        ``(N, H, W)`` on the RSU grid, each dimmed as the vehicle's route band (by ``route_value / 255``): with
+        ``env.route_priority`` > 0 a vehicle sees the right of way of the others' routes as of its own."""
         if self.config.intent == "none":
-            return {}
+            return [], np.zeros((0, *S.RSU_GRID.shape), np.uint8)
         intents = {a: self._intent(self.vehicles[a]) for a in live if not self.vehicles[a].ego.crashed}
-        intents = {a: p for a, p in intents.items() if p is not None}
-        if not intents:
-            return {}
-        layer = S.RSU_CHANNELS.index("intents")
-        names = list(intents)
+        names = [a for a, p in intents.items() if p is not None]
         drawn = self.rasterizer.intent_layers(RSU_POSE, [intents[a] for a in names], 0.5 * self.config.intent_width,
                                               [self.vehicles[a].route_value / ON for a in names])
-        rsu_frame[layer] = drawn.max(axis=0)  # (H, W)
+        return names, drawn
+
+    def _own_copies(self, rsu_frame: np.ndarray, names: list[str], drawn: np.ndarray) -> dict[str, np.ndarray]:
+        """Each reporting vehicle's copy of ``rsu_frame`` (which shows every band: the RSU's own view), its
+        ``intents`` layer drawn without its own band (a planner reading back its previous plan would learn to
+        copy it); the others receive the frame itself."""
+        layer = S.RSU_CHANNELS.index("intents")
         copies = {}
-        for a in live:
-            if a in intents:  # the others' intents only (the frame itself when its own is not drawn)
-                copies[a] = rsu_frame.copy()
-                others = [i for i, b in enumerate(names) if b != a]
-                copies[a][layer] = drawn[others].max(axis=0) if others else 0
+        for i, a in enumerate(names):
+            copies[a] = rsu_frame.copy()
+            others = np.delete(drawn, i, axis=0)  # (N - 1, H, W)
+            copies[a][layer] = others.max(axis=0) if len(others) else 0
         return copies
 
     def _observe(self) -> dict[str, dict[str, np.ndarray]]:

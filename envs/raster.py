@@ -849,8 +849,10 @@ class Rasterizer:
         pose: Pose,
         objects: Objects,
         route: np.ndarray | None,
+        intents: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Assemble the uint8 ``(C, H, W)`` raster of ``channels`` from a computed scene."""
+        """Assemble the uint8 ``(C, H, W)`` raster of ``channels`` from a computed scene; ``route`` and ``intents``
+        are given (P,) layers, not perceived (None leaves them empty)."""
         height, width = tab.shape
         out = np.zeros((len(channels), height * width), dtype=np.uint8)
         veh = ~objects.is_vru[scene.obj]
@@ -865,6 +867,9 @@ class Rasterizer:
             elif name == "route":
                 if route is not None:
                     row[:] = route
+            elif name == "intents":
+                if intents is not None:
+                    row[:] = intents.ravel()
             elif name == "vehicles":
                 row[scene.pix[veh]] = ON
             elif name == "vrus":
@@ -875,8 +880,6 @@ class Rasterizer:
                 row[:] = VELOCITY_ZERO
                 if len(scene.pix):
                     row[scene.pix] = v_code[:, 0 if name == "vx" else 1]
-            elif name == "intents":
-                pass  # not perceived: the env draws the intents it relays (Rasterizer.intent_layers)
             else:
                 raise ValueError(f"unknown channel {name!r}")
         return out.reshape(len(channels), height, width)
@@ -924,10 +927,11 @@ class Rasterizer:
                 out[i, near] = values if scales is None else np.rint(values * float(scales[i])).astype(np.uint8)
         return out.reshape(len(polylines), *tab.shape)  # (N, H, W)
 
-    def rsu_view(self, pose: Pose, objects: Objects) -> np.ndarray:
+    def rsu_view(self, pose: Pose, objects: Objects, intents: np.ndarray | None = None) -> np.ndarray:
         """uint8 ``(len(RSU_CHANNELS), Hr, Wr)`` view on ``rsu_grid`` in the frame of ``pose``; the
         mast-mounted sensor's line of sight is blocked by buildings only, so every object is drawn
-        where a building does not hide it."""
+        where a building does not hide it. ``intents`` ``(Hr, Wr)`` is the relayed ``intents`` layer
+        (:meth:`intent_layers`; None leaves it empty)."""
         tab = self._tables[self.rsu_grid]
         scene = self._scene(pose, tab, objects, None, use_objects=False)
-        return self._paint(spaces.RSU_CHANNELS, tab, scene, pose, objects, None)
+        return self._paint(spaces.RSU_CHANNELS, tab, scene, pose, objects, None, intents)

@@ -32,6 +32,9 @@ FFN_KINDS = ("moe", "dense")
 MOTION_VARIANTS = ("3d", "2plus1d")
 POSITION_KINDS = ("learned", "rotary")
 WARP_MODES = ("bilinear", "nearest")
+# the late merge copies the RSU's object pixels (a gather of the uint8 layers, fusion.ObjectMerge): blending them
+# bilinearly would smear a 1 m pedestrian into four half-occupied pixels
+LATE_WARP_MODES = ("nearest",)
 ROAD_TOKEN_FUSIONS = ("planning", "planning_late")  # the fusions whose context holds road tokens
 OBJECT_CHANNELS = ("vehicles", "vrus")  # object layers (in both rasters) the occupancy heads may predict
 
@@ -245,7 +248,7 @@ class LateFusionConfig:
     self_box: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        _choice("LateFusionConfig", "warp_mode", self.warp_mode, WARP_MODES)
+        _choice("LateFusionConfig", "warp_mode", self.warp_mode, LATE_WARP_MODES)
         if self.self_box and (len(self.self_box) != 3 or not self.self_box[0] < self.self_box[1]
                               or not self.self_box[2] > 0):
             raise ValueError(

@@ -34,6 +34,7 @@ from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from d2p_rl import spaces
@@ -44,10 +45,12 @@ from d2p_rl.model.layers import output_size
 from d2p_rl.model.motion import MotionNetwork
 from d2p_rl.model.purify import PURIFIERS, NoPurification
 from d2p_rl.model.tokenizer import FlexibleTokenizer, TokenizerOut
-from d2p_rl.model.warp import PoseWarp
+from d2p_rl.model.warp import PoseWarp, nearest_source_index
 
 VELOCITY_ZERO = 128.0 / 255.0
 """Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
+HALF = 127
+"""The largest uint8 raster value at or below 0.5 once divided by 255: a pixel holds an object above it."""
 
 RoadFeatures = torch.Tensor | tuple[torch.Tensor, ...]
 """What a fusion's ``encode_road`` returns and its ``forward`` takes back as ``road``."""
@@ -254,12 +257,18 @@ class ObjectMerge(nn.Module):
     its own frame) are rotated into the ego axes and used where the RSU sees an object the ego does not.
     With ``late.self_box`` the RSU's object pixels inside that ego-frame box are dropped first: the RSU draws
     the receiving vehicle too, and after the latency that drawing lies on and behind it.
+
+    The warp is nearest-pixel (a merge copies the RSU's pixels), so it is a gather of the uint8 layers
+    (:func:`~d2p_rl.model.warp.nearest_source_index`) and the object merge runs on uint8 before the one float
+    conversion; only the velocities of the RSU-only pixels (a few percent of the raster) are rotated in float.
+    The result is ``grid_sample``'s float merge bit for bit at a fraction of the memory traffic: the merge was
+    ~45 ms of a ~255 ms training step at batch 64 on the 2-core CPU (README, session 43).
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
         lc = cfg.late
-        self.warp = PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, lc.warp_mode)
+        self.src, self.dst = spaces.RSU_GRID, spaces.EGO_GRID
         rsu_names = list(lc.object_channels) + list(lc.velocity_channels)
         self.register_buffer(
             "rsu_index", torch.tensor([spaces.RSU_CHANNELS.index(c) for c in rsu_names]), persistent=False
@@ -275,12 +284,11 @@ class ObjectMerge(nn.Module):
             persistent=False,
         )
         self.n_obj = len(lc.object_channels)
-        self.size = spaces.EGO_GRID.shape
         self.register_buffer("self_mask", self_box_mask(lc.self_box), persistent=False)  # (H, W) or None
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
-        """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers as float (B_r, T, n, H, W)."""
-        return raster_to_float(rsu_bev.index_select(2, self.rsu_index), channels_last=False)  # warped, not convolved
+        """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers (B_r, T, n, H, W), uint8."""
+        return rsu_bev.index_select(2, self.rsu_index)  # warped, not convolved
 
     def newest_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """The merged ego raster's newest frame, (B, C, H, W) float, from a batch of observations (one RSU
@@ -293,35 +301,29 @@ class ObjectMerge(nn.Module):
     def forward(
         self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
     ) -> torch.Tensor:
-        """Ego raster (B, T, C, H, W) uint8 + RSU layers (B_r, T, n, H_r, W_r) float -> merged ego raster, float.
-
-        The raster is converted here (:func:`raster_to_float`) and merged into that fresh tensor in place:
-        two full-size copies fewer than merging into a copy of a float input (README, session 39).
-        """
-        merged = raster_to_float(bev)  # (B, T, C, H, W), owned here: written in place below
-        B, T, C, H, W = merged.shape
+        """Ego raster (B, T, C, H, W) uint8 + RSU layers (B_r, T, n, H_r, W_r) uint8 (:meth:`encode`; B_r = B, or
+        1 for one message shared by every vehicle) -> merged ego raster, float (:func:`raster_to_float`)."""
+        B, T, C, H, W = bev.shape
         Br, _, n, Hr, Wr = road.shape
-        warped = self.warp(road.reshape(Br, T * n, Hr, Wr), pose, self.size)  # (B, T*n, H, W)
-        warped = warped.reshape(B, T, n, H, W)  # (B, T, n, H, W)
-        warped.masked_fill_(~valid.reshape(B, 1, 1, 1, 1), 0.0)  # no message: nothing to merge
+        index = nearest_source_index(pose, valid, self.src, self.dst)  # (B, H*W), Hr*Wr = nothing there
+        flat = F.pad(road.reshape(Br, T * n, Hr * Wr), (0, 1))  # (B_r, T*n, Hr*Wr + 1): a zero pixel last
+        flat = flat.expand(B, T * n, Hr * Wr + 1)  # (B, T*n, Hr*Wr + 1): one message shared by all poses
+        warped = flat.gather(2, index[:, None].expand(B, T * n, H * W)).reshape(B, T, n, H, W)  # uint8
+        obj_r = warped[:, :, : self.n_obj]  # (B, T, n_obj, H, W)
         if self.self_mask is not None:  # the RSU's drawing of the ego itself
-            warped[:, :, : self.n_obj].masked_fill_(self.self_mask, 0.0)
-        obj_r, vel_r = (
-            warped[:, :, : self.n_obj],
-            warped[:, :, self.n_obj :] - VELOCITY_ZERO,
-        )  # (B, T, n_obj|2, H, W)
-        c = torch.cos(pose[:, 2]).reshape(B, 1, 1, 1)  # (B, 1, 1, 1)
-        s = torch.sin(pose[:, 2]).reshape(B, 1, 1, 1)  # (B, 1, 1, 1)
-        vx = c * vel_r[:, :, 0] - s * vel_r[:, :, 1]  # (B, T, H, W): RSU axes -> ego axes
-        vy = s * vel_r[:, :, 0] + c * vel_r[:, :, 1]  # (B, T, H, W)
-        vel_r = torch.stack([vx, vy], dim=2) + VELOCITY_ZERO  # (B, T, 2, H, W)
-        obj_e = merged.index_select(2, self.obj_index)  # (B, T, n_obj, H, W)
-        rsu_only = (obj_r.amax(2, keepdim=True) > 0.5) & (
-            obj_e.amax(2, keepdim=True) <= 0.5
-        )  # (B, T, 1, H, W)
-        vel = torch.where(rsu_only, vel_r, merged.index_select(2, self.vel_index))  # (B, T, 2, H, W)
-        merged.index_copy_(2, self.obj_index, torch.maximum(obj_e, obj_r))
-        return merged.index_copy_(2, self.vel_index, vel)  # (B, T, C, H, W)
+            obj_r = obj_r.masked_fill(self.self_mask, 0)
+        obj_e = bev.index_select(2, self.obj_index)  # (B, T, n_obj, H, W)
+        rsu_only = (obj_r.amax(2) > HALF) & (obj_e.amax(2) <= HALF)  # (B, T, H, W): x / 255 > 0.5
+        objects = bev.clone().index_copy_(2, self.obj_index, torch.maximum(obj_e, obj_r))  # bev's memory layout
+        merged = raster_to_float(objects)  # (B, T, C, H, W)
+        b, t, i, j = rsu_only.nonzero(as_tuple=True)  # (K,) each: the RSU-only object pixels
+        vel_r = raster_to_float(warped[b, t, self.n_obj :, i, j], channels_last=False) - VELOCITY_ZERO  # (K, 2)
+        c, s = torch.cos(pose[:, 2])[b], torch.sin(pose[:, 2])[b]  # (K,)
+        vx = c * vel_r[:, 0] - s * vel_r[:, 1]  # (K,): RSU axes -> ego axes
+        vy = s * vel_r[:, 0] + c * vel_r[:, 1]  # (K,)
+        vel = torch.stack([vx, vy], dim=1) + VELOCITY_ZERO  # (K, 2)
+        merged[b[:, None], t[:, None], self.vel_index[None, :], i[:, None], j[:, None]] = vel.to(merged.dtype)
+        return merged  # (B, T, C, H, W)
 
 
 class LateFusion(nn.Module):

@@ -79,3 +79,25 @@ class PoseWarp(nn.Module):
         grid = F.affine_grid(theta, [B, C, *size], align_corners=False)  # (B, H, W, 2)
         x = x.expand(B, C, h, w) if Bx != B else x  # (B, C, h, w): one message shared by all poses
         return F.grid_sample(x, grid, mode=self.mode, padding_mode="zeros", align_corners=False)
+
+
+def nearest_source_index(pose: torch.Tensor, valid: torch.Tensor, src: RasterGrid, dst: RasterGrid) -> torch.Tensor:
+    """(B, H*W) long: for each dst-grid cell, the flat index ``row * w + col`` of the src-grid pixel that
+    ``grid_sample(mode="nearest", padding_mode="zeros", align_corners=False)`` reads there, or ``h * w`` where
+    it reads the zero padding (outside the src window, or the whole row when ``valid`` is False).
+
+    The same ``affine_grid`` and the same float ops as ATen's CPU kernel (``(g + 1) * size / 2 - 0.5``, rounded
+    half to even), so gathering a src map with it gives ``grid_sample``'s nearest warp bit for bit, on any
+    dtype: the late merge warps the uint8 RSU object layers this way (``d2p_rl.model.fusion.ObjectMerge``).
+    The grid is computed in fp32 under autocast too: in bf16 a 64-pixel coordinate is off by up to a quarter pixel.
+    """
+    B = pose.shape[0]
+    (h, w), (H, W) = src.shape, dst.shape
+    with torch.autocast(pose.device.type, enabled=False):
+        theta = pose_to_theta(pose.float(), src, dst)  # (B, 2, 3)
+        grid = F.affine_grid(theta, [B, 1, H, W], align_corners=False)  # (B, H, W, 2)
+    col = ((grid[..., 0] + 1) * (w / 2) - 0.5).round()  # (B, H, W) src column, float
+    row = ((grid[..., 1] + 1) * (h / 2) - 0.5).round()  # (B, H, W) src row, float
+    inside = (col > -1) & (col < w) & (row > -1) & (row < h) & valid.reshape(B, 1, 1)  # (B, H, W)
+    index = torch.where(inside, row * w + col, torch.full_like(row, h * w))  # (B, H, W)
+    return index.long().reshape(B, H * W)  # (B, H*W)

@@ -606,7 +606,7 @@ class Objective(nn.Module):
             loss = loss + cfg.road_aux_weight * aux
             parts["train/road_aux"] = aux.detach()
         if out.ego_occupancy is not None and cfg.ego_aux_weight > 0:
-            occ_target = self.planner.ego_aux_label(obs)  # (B, n, h, w) of the input as augmented
+            occ_target = self.planner.ego_aux_label(out)  # (B, n, h, w) of the input as augmented
             every = torch.ones(occ_target.shape[0], dtype=torch.bool, device=occ_target.device)
             aux = occupancy_bce(out.ego_occupancy, occ_target, every)
             loss = loss + cfg.ego_aux_weight * aux
@@ -709,7 +709,7 @@ def validate(planner: nn.Module, dataset: ExpertDataset, indices: list[int], bat
         if out.road_occupancy is not None:
             heads.append(("road_aux", out.road_occupancy, *planner.road_aux.label(batch)))
         if out.ego_occupancy is not None:
-            target = planner.ego_aux_label(obs)
+            target = planner.ego_aux_label(out)
             heads.append(("ego_aux", out.ego_occupancy, target, target.new_ones(target.shape[0], dtype=torch.bool)))
         for name, logits_, target, valid in heads:
             counts = occupancy_counts(logits_, target, valid).cpu()

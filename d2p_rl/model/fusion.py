@@ -58,13 +58,16 @@ RoadFeatures = torch.Tensor | tuple[torch.Tensor, ...]
 
 class StreamTokens(NamedTuple):
     """tokens (B, n, d); mask (B, n) bool, True = valid; types (n,) EGO / ROAD; router outputs by
-    tokenizer name: logits (B, k, E) and expert indices (B, k, top_k)."""
+    tokenizer name: logits (B, k, E) and expert indices (B, k, top_k); ego_input (B, T, C, H, W) float, the
+    raster the ego stream's encoder read (for the late fusions with the RSU's objects merged in): the
+    ego-occupancy head's label is made from its newest frame (``d2p_rl.model.ego_aux``)."""
 
     tokens: torch.Tensor
     mask: torch.Tensor
     types: torch.Tensor
     router_logits: dict[str, torch.Tensor]
     expert_indices: dict[str, torch.Tensor]
+    ego_input: torch.Tensor
 
 
 def _router(outs: Mapping[str, TokenizerOut]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
@@ -193,15 +196,11 @@ class PlanningFusion(nn.Module):
         """The road motion features out of what :meth:`encode_road` returned."""
         return road
 
-    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The newest frame of the ego stream's input raster, (B, C, H, W) float (the ego-occupancy head's
-        label, ``d2p_rl.model.ego_aux``); every fusion has this method."""
-        return raster_to_float(obs["bev"][:, -1])
-
     def forward(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
-        ego = self.ego(self.ego_raster(obs, road, valid, pose))  # tokens (B, k_e, d)
+        ego_input = self.ego_raster(obs, road, valid, pose)  # (B, T, C, H, W)
+        ego = self.ego(ego_input)  # tokens (B, k_e, d)
         road = self.road_motion_of(road)  # (B_r, C_m, h_r, w_r) in the RSU frame
         road_map = self.warp(road, pose, self.ego_size)  # (B, C_m, h, w) in the ego grid
         road_map = torch.where(valid[:, None, None, None], road_map, torch.zeros_like(road_map))
@@ -212,7 +211,8 @@ class PlanningFusion(nn.Module):
         k_e, k_r = ego.tokens.shape[1], road_tokens.shape[1]
         mask = torch.cat([valid.new_ones(B, k_e), valid[:, None].expand(B, k_r)], dim=1)  # (B, k_e + k_r)
         logits, experts = _router({"ego": ego, "road": rd})
-        return StreamTokens(torch.cat([ego.tokens, road_tokens], dim=1), mask, self.types, logits, experts)
+        return StreamTokens(torch.cat([ego.tokens, road_tokens], dim=1), mask, self.types, logits, experts,
+                            ego_input)
 
 
 class NoFusion(nn.Module):
@@ -227,16 +227,13 @@ class NoFusion(nn.Module):
     def encode_road(self, rsu_bev: torch.Tensor | None) -> None:
         return None
 
-    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The newest frame of the ego raster, (B, C, H, W) float (see :meth:`PlanningFusion.ego_frame`)."""
-        return raster_to_float(obs["bev"][:, -1])
-
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor | None) -> StreamTokens:
         B = obs["bev"].shape[0]
-        ego = self.ego(raster_to_float(obs["bev"]))
+        ego_input = raster_to_float(obs["bev"])  # (B, T, C, H, W)
+        ego = self.ego(ego_input)
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
-        return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+        return StreamTokens(ego.tokens, mask, self.types, logits, experts, ego_input)
 
 
 def self_box_mask(box: Sequence[float]) -> torch.Tensor | None:
@@ -290,14 +287,6 @@ class ObjectMerge(nn.Module):
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers (B_r, T, n, H, W), uint8."""
         return rsu_bev.index_select(2, self.rsu_index)  # warped, not convolved
 
-    def newest_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The merged ego raster's newest frame, (B, C, H, W) float, from a batch of observations (one RSU
-        message per vehicle): what the ego stream reads now, with only that frame merged (the ego-occupancy
-        head's label)."""
-        valid, pose = rsu_link(obs)
-        road = self.encode(obs["rsu_bev"][:, -1:])  # (B, 1, n, H_r, W_r)
-        return self(obs["bev"][:, -1:], road, valid, pose)[:, 0]  # (B, C, H, W)
-
     def forward(
         self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
     ) -> torch.Tensor:
@@ -340,17 +329,14 @@ class LateFusion(nn.Module):
     def encode_road(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         return self.merge.encode(rsu_bev)
 
-    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The merged ego raster's newest frame, (B, C, H, W) float (see :meth:`PlanningFusion.ego_frame`)."""
-        return self.merge.newest_frame(obs)
-
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
-        ego = self.ego(self.merge(obs["bev"], road, valid, pose))
+        ego_input = self.merge(obs["bev"], road, valid, pose)  # (B, T, C, H, W)
+        ego = self.ego(ego_input)
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
-        return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+        return StreamTokens(ego.tokens, mask, self.types, logits, experts, ego_input)
 
 
 class PlanningLateFusion(PlanningFusion):
@@ -371,10 +357,6 @@ class PlanningLateFusion(PlanningFusion):
 
     def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         return road[0]
-
-    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The merged ego raster's newest frame, (B, C, H, W) float: the RSU's objects drawn in."""
-        return self.merge.newest_frame(obs)
 
 
 class PerceptionFusion(nn.Module):
@@ -401,16 +383,12 @@ class PerceptionFusion(nn.Module):
         """RSU rasters (B_r, T, C, H, W) uint8 -> RSU-frame [features; occupancy] (B_r, T, C', h, w)."""
         return self.road_stream(raster_to_float(rsu_bev))
 
-    def ego_frame(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The newest frame of the ego raster, (B, C, H, W) float: the raster the ego stream's encoder reads
-        (the RSU's features join after it)."""
-        return raster_to_float(obs["bev"][:, -1])
-
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         Br, T, C, h, w = road.shape
         valid, pose = rsu_link(obs)
-        ego_f = self.ego.stream(raster_to_float(obs["bev"]))  # (B, T, C, H, W)
+        ego_input = raster_to_float(obs["bev"])  # (B, T, C_raw, H_raw, W_raw): the RSU joins after the encoder
+        ego_f = self.ego.stream(ego_input)  # (B, T, C, H, W)
         H, W = self.size
         road_f = self.warp(road.reshape(Br, T * C, h, w), pose, self.size)  # (B, T*C, H, W)
         road_f = road_f.reshape(B, T, C, H, W)  # (B, T, C, H, W) in the ego grid
@@ -424,7 +402,7 @@ class PerceptionFusion(nn.Module):
         ego = self.ego.tokenizer(self.ego.motion(fused))
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
-        return StreamTokens(ego.tokens, mask, self.types, logits, experts)
+        return StreamTokens(ego.tokens, mask, self.types, logits, experts, ego_input)
 
 
 FUSIONS: dict[str, type[nn.Module]] = {

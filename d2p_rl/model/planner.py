@@ -50,6 +50,9 @@ class PlannerOutput:
       which ego-grid cells hold the RSU's objects, read out of the road tokens), else None.
     - ego_occupancy: (B, n, h, w) logits of the auxiliary ego-occupancy head (``PlannerConfig.ego_aux``: which
       ego-grid cells hold the objects of the ego stream's input, read out of the ego tokens), else None.
+    - ego_frame: (B, C, H, W) float, the newest frame of the ego stream's input raster as the fusion built it
+      (for the late fusions with the RSU's objects merged in), from which :meth:`Planner.ego_aux_label` makes
+      the head's label; None without the head.
     - modes: (B, K, T_f, 2) [m] every candidate plan of a head with ``decoder.n_modes`` K > 1 (``waypoints``
       is the best-scored one), else None; mode_logits: (B, K) their scores, else None.
     """
@@ -65,6 +68,7 @@ class PlannerOutput:
     mode_logits: torch.Tensor | None = None
     road_occupancy: torch.Tensor | None = None
     ego_occupancy: torch.Tensor | None = None
+    ego_frame: torch.Tensor | None = None
 
 
 class ConditionEmbed(nn.Module):
@@ -131,9 +135,10 @@ class Planner(nn.Module):
         occupancy = None
         if self.road_aux is not None:
             occupancy = self.road_aux(streams.tokens[:, streams.types == ROAD])  # (B, n, h, w)
-        ego_occupancy = None
+        ego_occupancy = ego_frame = None
         if self.ego_aux is not None:
             ego_occupancy = self.ego_aux(streams.tokens[:, streams.types == EGO])  # (B, n, h, w)
+            ego_frame = streams.ego_input[:, -1]  # (B, C, H, W), a view of what the encoder read
         return PlannerOutput(
             waypoints=head.waypoints * self.waypoint_scale,
             router_logits=streams.router_logits,
@@ -146,14 +151,16 @@ class Planner(nn.Module):
             mode_logits=head.mode_logits,
             road_occupancy=occupancy,
             ego_occupancy=ego_occupancy,
+            ego_frame=ego_frame,
         )
 
-    def ego_aux_label(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The ego-occupancy head's target (B, n, h, w) for a batch of observations: the newest frame of the
-        ego stream's input as the fusion builds it (``ego_frame``). Needs ``PlannerConfig.ego_aux``."""
-        if self.ego_aux is None:
+    def ego_aux_label(self, out: PlannerOutput) -> torch.Tensor:
+        """The ego-occupancy head's target (B, n, h, w) for the batch ``out`` was computed on: the newest frame
+        of the ego stream's input as the fusion built it (``out.ego_frame``; the late merge is not run again).
+        Needs ``PlannerConfig.ego_aux``."""
+        if self.ego_aux is None or out.ego_frame is None:
             raise ValueError("ego_aux_label needs a planner with PlannerConfig.ego_aux.channels set")
-        return self.ego_aux.target(self.fusion.ego_frame(obs))
+        return self.ego_aux.target(out.ego_frame)
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameters by role; every parameter is in exactly one group.

@@ -37,6 +37,31 @@ def test_the_target_marks_the_cells_holding_a_set_pixel_of_the_newest_frame():
     assert target[0, 0, 1, 2] == 1 and target.sum() == 1
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_the_threshold_is_pixel_value_128_in_either_dtype(dtype):
+    """128 / 255 rounds to exactly 0.5 in bf16 (the raster's dtype under autocast): the label still counts it."""
+    raw = torch.zeros(1, len(spaces.EGO_CHANNELS), 64, 64, dtype=torch.uint8)
+    raw[0, VRUS, 0, 0], raw[0, VRUS, 0, 9], raw[0, VRUS, 9, 0] = 128, 127, 255
+    target = ego_occupancy_target((raw.to(dtype) / 255).to(dtype), torch.tensor([VRUS]), (8, 8))
+    assert target.dtype == torch.float32
+    assert target[0, 0].nonzero().tolist() == [[0, 0], [1, 0]]
+
+
+def test_the_label_is_the_newest_frame_the_encoder_read_not_a_second_merge():
+    """``out.ego_frame`` is a view of the merged raster the ego encoder read: the label equals a merge of the
+    newest frame alone, bit for bit (each frame is merged on its own)."""
+    from d2p_rl.model.fusion import rsu_link
+
+    planner = _planner("d2p_late", "ego_aux").eval()
+    obs = random_observation(3, "cpu", torch.Generator().manual_seed(6))
+    out = planner(obs)
+    merge, (valid, pose) = planner.fusion.merge, rsu_link(obs)
+    alone = merge(obs["bev"][:, -1:], merge.encode(obs["rsu_bev"][:, -1:]), valid, pose)[:, 0]
+    assert torch.equal(out.ego_frame, alone)
+    assert torch.equal(planner.ego_aux_label(out), ego_occupancy_target(alone, planner.ego_aux.index,
+                                                                        planner.ego_aux.size))
+
+
 @pytest.mark.parametrize("fusion", ["default", "d2p_late"])
 def test_the_label_is_what_the_ego_stream_reads(fusion):
     """The plain D2P ego stream reads its own raster only; d2p_late's also reads the RSU's pedestrians, drawn in
@@ -52,7 +77,7 @@ def test_the_label_is_what_the_ego_stream_reads(fusion):
         obs["bev"][0, -1, VRUS, 60, 5] = 255  # the ego's own pedestrian, newest frame
         obs["bev"][0, 0, VRUS, 5, 60] = 255  # an older frame: not the label's
         obs["rsu_bev"][0, -1, spaces.RSU_CHANNELS.index("vrus"), r, c] = 255
-        target = planner.ego_aux_label(obs)
+        target = planner.ego_aux_label(planner(obs))
         assert target.shape == (1, 1, *size)
         assert target[0, 0, 60 // 8, 5 // 8] == 1
         assert target[0, 0, 5 // 8, 60 // 8] == 0
@@ -72,7 +97,7 @@ def test_the_head_reads_the_ego_tokens_only():
     assert not torch.allclose(planner(other_ego).ego_occupancy, out.ego_occupancy)  # the ego raster: yes
     planner.zero_grad()
     every = torch.ones(2, dtype=torch.bool)
-    occupancy_bce(out.ego_occupancy, planner.ego_aux_label(obs), every).backward()
+    occupancy_bce(out.ego_occupancy, planner.ego_aux_label(out), every).backward()
     groups = planner.param_groups()
     assert groups["aux"] and all(p.grad is not None for p in groups["aux"])
     untouched = groups["decoder"] + list(planner.fusion.road_tokenizer.parameters())
@@ -86,7 +111,7 @@ def test_without_the_head_there_is_no_output_and_no_label():
     obs = random_observation(1, "cpu", torch.Generator().manual_seed(0))
     assert planner(obs).ego_occupancy is None
     with pytest.raises(ValueError, match="ego_aux.channels"):
-        planner.ego_aux_label(obs)
+        planner.ego_aux_label(planner(obs))
 
 
 @pytest.mark.parametrize("names", [("single", "ego_aux"), ("late_fusion", "ego_aux"),
@@ -94,7 +119,8 @@ def test_without_the_head_there_is_no_output_and_no_label():
 def test_every_fusion_builds_the_head_and_its_label(names):
     planner = _planner(*names).eval()
     obs = random_observation(2, "cpu", torch.Generator().manual_seed(2))
-    assert planner(obs).ego_occupancy.shape == planner.ego_aux_label(obs).shape == (2, 1, *planner.ego_aux.size)
+    out = planner(obs)
+    assert out.ego_occupancy.shape == planner.ego_aux_label(out).shape == (2, 1, *planner.ego_aux.size)
 
 
 def test_bad_ego_aux_configs_are_refused():

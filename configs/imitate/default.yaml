@@ -3,6 +3,8 @@
 # included: the paper's D2P (`model=[default]`) took 29.6 min from nothing on the AVX2-only box on a fast day (fp32,
 # ~280-300 training samples/s with the allocator tuned, d2p_rl/runtime.py: README session 21) and 37.1 min on a slow
 # one (session 34); this recipe trains at ~210 samples/s there: 35.5 min given the data plus 3.2 min of collection.
+# Session 43 (the late merge on uint8, one merge per step: a step 0.86x the time): 31.9 min from nothing at seed 1,
+# 36.6 min at seed 0 on a day whose box collected the same episodes 1.23x slower.
 # D2P with the RSU's objects also merged into the ego stream's raster (configs/model/d2p_late.yaml): the only
 # variant whose plans follow a pedestrian only the RSU shows (`d2p-rl probe`), +5.33 / +11.19 DS over `single` on
 # `occlusion` at seeds 0 / 1 (README, session 35); `model=[default]` is the paper's D2P.

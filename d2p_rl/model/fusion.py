@@ -258,8 +258,9 @@ class ObjectMerge(nn.Module):
     The warp is nearest-pixel (a merge copies the RSU's pixels), so it is a gather of the uint8 layers
     (:func:`~d2p_rl.model.warp.nearest_source_index`) and the object merge runs on uint8 before the one float
     conversion; only the velocities of the RSU-only pixels (a few percent of the raster) are rotated in float.
-    The result is ``grid_sample``'s float merge bit for bit at a fraction of the memory traffic: the merge was
-    ~45 ms of a ~255 ms training step at batch 64 on the 2-core CPU (README, session 43).
+    The result is ``grid_sample``'s float merge bit for bit at a quarter of the memory traffic: on the 2-core
+    CPU at batch 64 the merge went from 49 to 29 ms and a training step from 259 to 223 ms (README, session 43).
+    It also runs under bf16 autocast, where the float merge failed (``grid_sample`` autocasts to fp32).
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:

@@ -23,15 +23,12 @@ from d2p_rl.model.road_aux import OccupancyReadout
 
 
 def ego_occupancy_target(frame: torch.Tensor, index: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(B, n, h, w) float in {0, 1}: which of the ``size`` cells hold a set pixel (uint8 >= 128, i.e. > 0.5 once
-    divided by 255) of the layers ``index`` (n,) of ``frame`` (B, C, H, W) float, an ego-grid raster frame;
-    ``size`` must divide (H, W). The threshold is 128 / 255 in the frame's own dtype: in bf16 (the planner's
-    input under autocast) 128 / 255 rounds to exactly 0.5."""
+    """(B, n, h, w) float in {0, 1}: which of the ``size`` cells hold a set pixel (> 0.5) of the layers ``index``
+    (n,) of ``frame`` (B, C, H, W) float, an ego-grid raster frame; ``size`` must divide (H, W)."""
     B, C, H, W = frame.shape
-    layers = frame.index_select(1, index)  # (B, n, H, W)
+    layers = frame.index_select(1, index).float()  # (B, n, H, W)
     h, w = size
-    peak = F.max_pool2d(layers, (H // h, W // w))  # (B, n, h, w)
-    return (peak >= torch.tensor(128 / 255, dtype=frame.dtype)).float().reshape(B, -1, h, w)  # (B, n, h, w)
+    return (F.max_pool2d(layers, (H // h, W // w)) > 0.5).to(layers.dtype).reshape(B, -1, h, w)  # (B, n, h, w)
 
 
 class EgoOccupancyHead(OccupancyReadout):

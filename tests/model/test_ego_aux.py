@@ -39,7 +39,8 @@ def test_the_target_marks_the_cells_holding_a_set_pixel_of_the_newest_frame():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_the_threshold_is_pixel_value_128_in_either_dtype(dtype):
-    """128 / 255 rounds to exactly 0.5 in bf16 (the raster's dtype under autocast): the label still counts it."""
+    """Under autocast the label is made from the bf16 raster the encoder read: pixel 128 (128 / 255 is 0.5039 in
+    bf16) still counts, 127 does not, as in fp32."""
     raw = torch.zeros(1, len(spaces.EGO_CHANNELS), 64, 64, dtype=torch.uint8)
     raw[0, VRUS, 0, 0], raw[0, VRUS, 0, 9], raw[0, VRUS, 9, 0] = 128, 127, 255
     target = ego_occupancy_target((raw.to(dtype) / 255).to(dtype), torch.tensor([VRUS]), (8, 8))

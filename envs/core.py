@@ -99,7 +99,6 @@ class _Vehicle:
     history: deque
     plan: np.ndarray | None = None
     plan_world: np.ndarray | None = None  # (T_FUTURE + 1, 2) the position it planned from, then its waypoints
-    route_value: int = ON  # its route band's pixel value (raster.route_value: the right of way, env.route_priority)
     prev_ds: float = 0.0
     accel: float = 0.0
 
@@ -272,10 +271,9 @@ class V2XParallelEnv(ParallelEnv):
             score = RouteScore(route.polyline, route.cumlen, cfg.blocked_time, cfg.blocked_speed,
                                cfg.route_deviation)
             follower = WaypointFollower(self.follower_config, world.sim_dt)
-            value = route_value(net, route.junction_lane, cfg.route_priority)
-            band = self.rasterizer.prepare_route(route.polyline, value=value)
-            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST),
-                                           route_value=value)
+            band = self.rasterizer.prepare_route(route.polyline,
+                                                 value=route_value(net, route.junction_lane, cfg.route_priority))
+            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST))
         for car in spec.parked:
             world.add_parked(car.position, car.heading)
         self._pending_cars = sorted(spec.cars, key=lambda c: c.time)
@@ -418,14 +416,14 @@ class V2XParallelEnv(ParallelEnv):
 
     def _intent_layers(self, live: list[str]) -> tuple[list[str], np.ndarray]:
         """The live, uncrashed vehicles that report an intent (``env.intent``; none for "none") and their bands
-        ``(N, H, W)`` on the RSU grid, each dimmed as the vehicle's route band (by ``route_value / 255``): with
+        ``(N, H, W)`` on the RSU grid, each dimmed as the vehicle's route band (by ``route_raster.value / 255``): with
         ``env.route_priority`` > 0 a vehicle sees the right of way of the others' routes as of its own."""
         if self.config.intent == "none":
             return [], np.zeros((0, *S.RSU_GRID.shape), np.uint8)
         intents = {a: self._intent(self.vehicles[a]) for a in live if not self.vehicles[a].ego.crashed}
         names = [a for a, p in intents.items() if p is not None]
         drawn = self.rasterizer.intent_layers(RSU_POSE, [intents[a] for a in names], 0.5 * self.config.intent_width,
-                                              [self.vehicles[a].route_value / ON for a in names])
+                                              [self.vehicles[a].route_raster.value / ON for a in names])
         return names, drawn
 
     def _own_copies(self, rsu_frame: np.ndarray, names: list[str], drawn: np.ndarray) -> dict[str, np.ndarray]:

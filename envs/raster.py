@@ -431,7 +431,7 @@ class RouteRaster:
 
     Build it with :meth:`Rasterizer.prepare_route` once per episode and pass it to every
     :meth:`Rasterizer.ego_view`: a view then samples it at its pixel centres by nearest neighbour (one
-    gather). ``values`` is the flat ``uint8`` (0 / 255) raster of ``window``, whose cells are those of
+    gather). ``values`` is the flat ``uint8`` (0 / ``value``) raster of ``window``, whose cells are those of
     the owner's static raster shifted by ``shift`` cells (``lattice`` identifies the owner's lattice).
     """
 
@@ -441,6 +441,7 @@ class RouteRaster:
     values: np.ndarray
     route: np.ndarray  # (K, 2) the world polyline it was built from
     width: float  # [m] band width
+    value: int = ON  # the band's pixel value (route_value: the route's right of way with env.route_priority)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -610,6 +611,7 @@ class Rasterizer:
                 np.zeros(1, np.uint8),
                 pts,
                 w,
+                int(value),
             )
         loose = _WorldWindow.around(pts.min(axis=0), pts.max(axis=0), win0.res, margin=0.5 * w)
         kx = int(math.floor((loose.x0 - win0.x0) / win0.res))
@@ -617,7 +619,8 @@ class Rasterizer:
         win = _WorldWindow(win0.x0 + kx * win0.res, win0.y0 + ky * win0.res, win0.res, loose.nx + 1, loose.ny + 1)
         band = _rasterise_bands(win, [pts], [0.5 * w])
         _clear_border(band)
-        return RouteRaster(win, (kx, ky), self._lattice, band.ravel().astype(np.uint8) * np.uint8(value), pts.copy(), w)
+        return RouteRaster(win, (kx, ky), self._lattice, band.ravel().astype(np.uint8) * np.uint8(value), pts.copy(), w,
+                           int(value))
 
     def _route_handle(self, route: RouteRaster | np.ndarray) -> RouteRaster:
         """A handle for ``route``: itself, or a cached raster of an array keyed by its *content*

@@ -62,6 +62,12 @@ def pose_to_theta(pose: torch.Tensor, src: RasterGrid, dst: RasterGrid) -> torch
     return theta[:, :2].to(pose.dtype).reshape(B, 2, 3)  # (B, 2, 3)
 
 
+def sampling_grid(pose: torch.Tensor, src: RasterGrid, dst: RasterGrid, size: tuple[int, int]) -> torch.Tensor:
+    """(B, H, W, 2) ``grid_sample`` grid (``align_corners=False``): for each cell of a ``size`` map spanning the
+    dst grid, where it lies in the src map's normalised coordinates, given the (B, 3) poses."""
+    return F.affine_grid(pose_to_theta(pose, src, dst), [pose.shape[0], 1, *size], align_corners=False)
+
+
 class PoseWarp(nn.Module):
     """Resamples src-frame maps (B or 1, C, h, w) into the dst grid (B, C, H, W) given (B, 3) poses.
 
@@ -75,8 +81,7 @@ class PoseWarp(nn.Module):
     def forward(self, x: torch.Tensor, pose: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         B = pose.shape[0]
         Bx, C, h, w = x.shape
-        theta = pose_to_theta(pose, self.src, self.dst)  # (B, 2, 3)
-        grid = F.affine_grid(theta, [B, C, *size], align_corners=False)  # (B, H, W, 2)
+        grid = sampling_grid(pose, self.src, self.dst, size)  # (B, H, W, 2)
         x = x.expand(B, C, h, w) if Bx != B else x  # (B, C, h, w): one message shared by all poses
         return F.grid_sample(x, grid, mode=self.mode, padding_mode="zeros", align_corners=False)
 
@@ -94,8 +99,7 @@ def nearest_source_index(pose: torch.Tensor, valid: torch.Tensor, src: RasterGri
     B = pose.shape[0]
     (h, w), (H, W) = src.shape, dst.shape
     with torch.autocast(pose.device.type, enabled=False):
-        theta = pose_to_theta(pose.float(), src, dst)  # (B, 2, 3)
-        grid = F.affine_grid(theta, [B, 1, H, W], align_corners=False)  # (B, H, W, 2)
+        grid = sampling_grid(pose.float(), src, dst, (H, W))  # (B, H, W, 2)
     col = ((grid[..., 0] + 1) * (w / 2) - 0.5).round()  # (B, H, W) src column, float
     row = ((grid[..., 1] + 1) * (h / 2) - 0.5).round()  # (B, H, W) src row, float
     inside = (col > -1) & (col < w) & (row > -1) & (row < h) & valid.reshape(B, 1, 1)  # (B, H, W)

@@ -110,7 +110,7 @@ def test_with_route_priority_each_band_is_dimmed_like_its_route_band():
     env = parallel_env(n_vehicles=3, scenario="unprotected_left", route_priority=1.0, intent="route",
                        channel=ChannelConfig(latency_ms=0, packet_loss=0.0))
     obs, _ = env.reset(seed=5)
-    values = [env.vehicles[a].route_value for a in env.vehicle_agents]
+    values = [env.vehicles[a].route_raster.value for a in env.vehicle_agents]
     assert len(set(values)) > 1  # the three approaches do not share one right of way
     polylines = [env._intent(env.vehicles[a]) for a in env.vehicle_agents]
     full = env.rasterizer.intent_layers(RSU_POSE, polylines, 1.0)

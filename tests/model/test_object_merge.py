@@ -14,7 +14,7 @@ from d2p_rl.model.bench import random_observation
 from d2p_rl.model.config import LateFusionConfig
 from d2p_rl.model.encoder import raster_to_float
 from d2p_rl.model.fusion import VELOCITY_ZERO, rsu_link
-from d2p_rl.model.warp import nearest_source_index, pose_to_theta
+from d2p_rl.model.warp import PoseWarp, nearest_source_index
 
 
 def _poses(B: int, seed: int) -> torch.Tensor:
@@ -26,10 +26,8 @@ def _poses(B: int, seed: int) -> torch.Tensor:
 
 
 def _grid_sample(x: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """The reference: ``PoseWarp``'s nearest warp of float maps (B, C, h, w) into the ego grid."""
-    theta = pose_to_theta(pose, spaces.RSU_GRID, spaces.EGO_GRID)
-    grid = F.affine_grid(theta, [pose.shape[0], x.shape[1], *spaces.EGO_GRID.shape], align_corners=False)
-    return F.grid_sample(x, grid, mode="nearest", padding_mode="zeros", align_corners=False)
+    """The reference: ``PoseWarp``'s nearest warp of float maps (B, C, h, w) into the ego grid (the old merge's)."""
+    return PoseWarp(spaces.RSU_GRID, spaces.EGO_GRID, "nearest")(x, pose, spaces.EGO_GRID.shape)
 
 
 def _reference_merge(merge, bev, rsu_bev, valid, pose):

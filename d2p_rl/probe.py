@@ -2,7 +2,7 @@
 
 The seed paper's case for the RSU is the occluded hazard: a pedestrian behind a parked car that the roadside view
 shows first. A planner can score well on the occlusion benchmark without reading it (caution learned at every parked
-car does as well, README sessions 24-33), so DS alone cannot say whether the RSU's view is used. This probe asks the
+car does as well, results, sessions 24-33), so DS alone cannot say whether the RSU's view is used. This probe asks the
 planner directly. The planner drives the benchmark's routes as ``evaluate --checkpoint`` drives them; at every step
 and for every connected vehicle it plans a second time from the same observation with the road users of one kind
 (``kind``: the raster layer of ``envs.expert.ROAD_USER_KINDS``) erased, and records how far the plan moves:

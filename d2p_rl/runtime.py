@@ -6,7 +6,7 @@ a few hundred MB of activations, so every step shrinks the heap and the next one
 page: on the 2-core CPU box the default training step spent a third of its time in the kernel (1.6 M minor
 page faults in 20 steps of ``d2p-rl bench planner``). Keeping ``M_TOP_PAD`` bytes at the top of the heap
 when trimming removes that churn: 207-216 -> 327-353 training samples/s at batch 64, peak RSS 759 -> 770 MB
-(README, session 20). The pad is address space, not memory: pages are only resident once a step has used
+(results, session 20). The pad is address space, not memory: pages are only resident once a step has used
 them, and the heap never keeps more than it held at its peak.
 
 Requests of 32 MiB and more get their own mapping (``M_MMAP_THRESHOLD``), so long-lived data such as an

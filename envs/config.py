@@ -71,7 +71,7 @@ class EnvConfig:
     # what the connected vehicles report to the RSU every step, which relays it in its frame's `intents` layer
     # (spaces.RSU_CHANNELS; each vehicle's copy without its own): "route" the next `intent_horizon` metres of their
     # routes, "plan" their current 2 s plans, "none" leaves the layer empty (the default: neither helped the imitation
-    # recipe at seed 0, README session 42)
+    # recipe at seed 0, results, session 42)
     intent: str = "none"
     intent_horizon: float = 30.0  # [m] of route ahead of the vehicle (intent="route")
     intent_width: float = 2.0  # [m] width of a relayed intent's band (a car's)

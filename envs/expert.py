@@ -12,7 +12,7 @@ rule-based autopilot of carla_garage:
    ``stop_margin`` before the conflict point. Once it can no longer stop before a car's zone it
    commits. ``forecast: velocity`` (``expert_cv``) extrapolates every road user along its current velocity
    instead, which the rasters' ``vx`` / ``vy`` layers show: labels that depend only on what a planner can
-   observe (no routes, no intents), at 1.6 DS less on ``default`` (README, session 17).
+   observe (no routes, no intents), at 1.6 DS less on ``default`` (results, session 17).
    Between connected vehicles the one with the lower lane priority (then the higher index) yields, so
    two experts never wait for each other; but one that can no longer stop before the zone (it did not
    yield: a learned planner at its wheel) is yielded to like any other car, so that DAgger labels teach

@@ -811,7 +811,7 @@ class Rasterizer:
         """Redraw each shown cyclist and pedestrian with its box grown by ``vru_margin`` on every side.
 
         A pedestrian is 0.6 m across: one pixel of the 1 m RSU raster, the one cue the RSU alone has on the
-        ghost routes (README, session 33). Only VRUs already shown (a pixel of their true box visible) are
+        ghost routes (results, session 33). Only VRUs already shown (a pixel of their true box visible) are
         grown, and only into visible pixels, so the margin makes a seen VRU larger but never reveals a
         hidden one.
         """

@@ -16,7 +16,7 @@ class PPOConfig:
     minibatch_size: int = 64  # [frames] per optimiser step (every frame holds all vehicles)
     clip_epsilon: float = 0.2
     gamma: float = 1.0  # undiscounted: the DS-delta rewards sum to DS / 100 only then; a discount also pays for
-    # arriving early, which DS does not (with 0.99 PPO traded crashes for speed: README, PPO fine-tuning)
+    # arriving early, which DS does not (with 0.99 PPO traded crashes for speed: results, session 6)
     lmbda: float = 0.95  # GAE lambda
     lr: float = 1e-5  # planner decoder + routers (Adam); the KL per step grows as (lr / init_std)^2
     std_lr: float = 3e-4  # the waypoint log-std
@@ -32,7 +32,7 @@ class PPOConfig:
     # reading, noise of std s turned a stop plan into a creep of ~8.9 s m/s, which forced s = 0.02 m)
     exploration: str = "held"  # held: noise redrawn every noise_hold steps; iid: fresh noise every policy step.
     # Held-out full DS, same start and config otherwise: held 71.73 -> 81.21 (best of 125 iterations, 60 min), iid
-    # 71.73 -> 71.29 at iteration 60 (held there: 74.26); README, session 6
+    # 71.73 -> 71.29 at iteration 60 (held there: 74.26); results, session 6
     noise_hold: int = 10  # [policy steps] (10 = 2 s) how long held noise lasts
     bootstrap_truncated: bool = False  # bootstrap V(next) at the 30 s time limit (False: the route's return ends)
     learn_std: bool = True

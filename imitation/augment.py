@@ -11,7 +11,7 @@ optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws 
   keeps them, so the planner must read those road users from the road stream. Without it the two streams
   agree almost everywhere in the data (the roadside view adds something in ~6 % of the samples,
   ``collect contrast=expert_ego``) and the planner learns to drive from the ego stream alone: an RSU cut
-  changed nothing in sessions 7-14 (README). Occlusion in the env looks the same (``visibility`` 0, no
+  changed nothing in sessions 7-14 (results). Occlusion in the env looks the same (``visibility`` 0, no
   objects drawn there), so the blacked-out samples teach what the test-time occluded cases need. Modality
   dropout of this kind is the standard cure for a multi-sensor model that leans on one input (e.g.
   Neverova et al., ModDrop, 2016).
@@ -22,14 +22,14 @@ optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws 
   (``envs.raster``: cells behind an occluder). The rest of the raster stays, so the planner keeps driving
   from its own stream and has to take that one road user, which the expert's label still reacts to, from
   the road stream. The whole-window blackout hides ~86 % of the object pixels of a sample and drove 14 DS
-  worse (README, session 15); a real occlusion hides one object and what is behind it.
+  worse (results, session 15); a real occlusion hides one object and what is behind it.
 
 - Counterfactual erasure (``ImitateConfig.counterfactual_rate``, :func:`erase_kind`): every road user of one
   kind (``vrus`` or ``vehicles``, the data's ``collect counterfactual=...``) is erased from both rasters, in
   every frame, and the sample is trained on the expert's plan from the same state as if they were not there
   (``cf_waypoints``). The planner then sees the same speed, route and history with two different labels, one
   per scene, so the only way to fit both is to read the road users: the cure for a planner whose plans do
-  not move when a pedestrian on its path is erased (README, session 30; the causal-confusion problem of
+  not move when a pedestrian on its path is erased (results, session 30; the causal-confusion problem of
   imitation, de Haan et al., NeurIPS 2019). Unlike the blackouts this hides nothing the label reacts to.
 
 A third, on the ego state rather than the streams:
@@ -39,7 +39,7 @@ A third, on the ego state rather than the streams:
   ChauffeurNet drops the past motion for the same reason, Bansal et al., 2018); without it the planner must
   read its motion from the raster history, where the scene shifts frame to frame as the vehicle moves. 0 is
   also what a standing vehicle reads, so at a standstill the two cases look alike: measured at p = 0.5 and 0.2,
-  the planner learns 0 as "speed unknown" and stands still at junctions far more often (README, session 19).
+  the planner learns 0 as "speed unknown" and stands still at junctions far more often (results, session 19).
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ class ShadowConfig:
     max_half_angle: float = 0.6  # [rad] road users (with trail) wider than this from the sensor are not shadowed
     trail_dilation: int = 2  # [cells] object pixels of the history frames this close join one road user
     # a road user with any ``vrus`` pixel counts this many times when the shadow picks one: 1 = uniform. The RSU
-    # pays most where a pedestrian or cyclist steps out from behind a vehicle (README, session 22: ghost
+    # pays most where a pedestrian or cyclist steps out from behind a vehicle (results, session 22: ghost
     # routes), and a uniform pick hides a VRU in only ~12 % of the shadows
     vru_weight: float = 1.0
 

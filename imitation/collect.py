@@ -88,7 +88,7 @@ class PerturbConfig:
     # probability that a perturbed segment brakes to a standstill instead (the vehicle executes a plan that
     # stays at its origin; no shift): the dataset then holds the expert's restarts from standstill where the
     # way is clear, which clean driving almost never shows (it stands only where something blocks it), the
-    # inertia problem of behaviour cloning (Codevilla et al., 2019; README, sessions 31-32)
+    # inertia problem of behaviour cloning (Codevilla et al., 2019; results, sessions 31-32)
     stop_prob: float = 0.0
 
     def __post_init__(self) -> None:

@@ -375,7 +375,7 @@ def _frame_store(key: str, n: int, like: torch.Tensor) -> torch.Tensor:
     A raster's (``RASTER_KEYS``) store has the shape (n, C, H, W) but channels-last memory ((n, H, W, C)
     contiguous): a batch gathered from it is laid out as the planner's convs read it
     (``model.encoder.raster_to_float``), so the uint8 -> float conversion of every step is a plain copy instead of a
-    transposing one (about 5 % of a training step, README session 40). The transposition is paid once here, when
+    transposing one (about 5 % of a training step, results, session 40). The transposition is paid once here, when
     the frames are loaded."""
     if key not in RASTER_KEYS:
         return torch.empty((n, *like.shape[1:]), dtype=like.dtype)

@@ -5,7 +5,7 @@ warmed-up decay ``d_t = min(decay, (1 + t) / (10 + t))`` (``t`` the step count o
 follows the weights closely early on and settles to a window of about ``1 / (1 - decay)`` steps. The average carries
 less of the last mini-batches' noise; it is what validation scores, ``best.pt`` stores and the DAgger rounds drive
 (``d2p-rl imitate ema=DECAY``, off by default). With the default cosine schedule it validates far better early in
-training but drives like the live weights at the end (README, session 13).
+training but drives like the live weights at the end (results, session 13).
 
 Only parameters are averaged; buffers (masks, rotary tables, raster constants) are taken from the live module.
 """

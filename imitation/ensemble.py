@@ -10,7 +10,7 @@ and the follower would chase each one; fused, a decision is kept until several p
 How plans are fused is chosen by name (``EnsembleConfig.fusion``, :data:`FUSIONS`): ``mean``, ACT's weighted
 mean of the waypoints, or ``medoid``, the one recent plan closest to all the others (weighted), which drives
 the majority's decision and never the average of "go" and "yield", a creep into the conflict zone. On the
-tuning benchmark the medoid drove worse than the mean (README, session 18), so ``mean`` is the default.
+tuning benchmark the medoid drove worse than the mean (results, session 18), so ``mean`` is the default.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ class EnsembleConfig:
     The defaults were picked on the tuning benchmark (``--benchmark tune``: 216 routes, seeds 30000-30011,
     disjoint from the held-out benchmarks; perfect V2X link) with the session-10 planner: window 1 (off) 70.90 DS,
     (3, 0.5) 73.72, (6, 0.5) 74.49, (6, 0.2) 76.83, (6, 0.0) 76.04, (10, 0.2) 75.94, (8, 0.3) 75.36,
-    (8, 0.1) 71.70, (3, 1.0) 70.17. On the held-out ``full`` benchmark: 67.32 off, 72.50 on (README).
+    (8, 0.1) 71.70, (3, 1.0) 70.17. On the held-out ``full`` benchmark: 67.32 off, 72.50 on (results).
     Re-checked in session 18 for the keyframe-weighted default planner on the same routes with the shipped link:
     flat within the noise for seed 0 (off 80.16, (6, 0.2) 78.69), 8.3 DS for seed 1 (off 63.33, (6, 0.2) 71.64).
     """

@@ -120,7 +120,7 @@ def starts(speed: torch.Tensor, waypoints: torch.Tensor, valid: torch.Tensor, st
     ``still_speed`` [m/s] and the plan's end speed at or above it, every waypoint valid.
 
     A planner that stands reads "stand" from its speed input and its unchanging raster history; the expert
-    goes on only a tenth of the standing samples (README, session 31), so under L1 (the conditional median) the
+    goes on only a tenth of the standing samples (results, session 31), so under L1 (the conditional median) the
     restart is outvoted wherever the planner cannot tell it from a wait, and it stays put: the inertia problem
     of behaviour cloning (Codevilla et al., 2019)."""
     return valid.all(-1) & (speed[:, 0] < still_speed) & (plan_end_speed(waypoints, dt) >= still_speed)

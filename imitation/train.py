@@ -103,7 +103,7 @@ class OptimConfig:
 class LossConfig:
     step_weights: list[float] | None = None  # per-waypoint L1 weights (T_f values) or None = uniform
     # per-scenario L1 weights of the samples, by scenario name (others 1): rare scenes get more of the gradient
-    # without more steps; the loss stays a weighted mean (ghost_pedestrian x3 drove worse: README, session 9)
+    # without more steps; the loss stays a weighted mean (ghost_pedestrian x3 drove worse: results, session 9)
     scenario_weights: dict[str, float] = field(default_factory=dict)
     # L1 weight of the samples where the RSU matters: their contrast_gap (the expert's plan vs the contrast
     # policy's, e.g. expert_ego: `collect` contrast) is >= contrast_threshold and the RSU message is valid
@@ -119,7 +119,7 @@ class LossConfig:
     keyframe_weight: float = 1.0
     keyframe_speed: float = 0.5  # [m/s] below this a vehicle counts as standing still
     # L1 weight of the starts (losses.starts: standing now, the expert's plan ends moving), on top of
-    # keyframe_weight: the restarts a copycat planner misses and then stands "blocked" (README, session 31). 1 = off
+    # keyframe_weight: the restarts a copycat planner misses and then stands "blocked" (results, session 31). 1 = off
     start_weight: float = 1.0
     # [m/s] > 0: a plan whose end speed differs from the speed now by at least this much is a keyframe too
     # (braking for a conflict or speeding up after it while moving); 0 = starts and stops only
@@ -132,7 +132,7 @@ class LossConfig:
     # contrast policy's plan from the same state, e.g. expert_ego: what the ego view alone justifies). With
     # "contrast" an RSU-critical state teaches both halves: brake with the RSU message, go on without it; the
     # contrast weight then applies to both. Needs data collected with `collect contrast=...` since sess. 26.
-    # Measured in session 27 (README): at seed 3 it did not help, and with contrast_weight=3 the planner read
+    # Measured in session 27 (results): at seed 3 it did not help, and with contrast_weight=3 the planner read
     # rsu_valid = 0 as "speed up" (occlusion with the RSU cut 52.44): evaluate with channel.packet_loss=1.0.
     label_without_rsu: str = "expert"
     # weight of the mode-score cross-entropy of a planner with several candidate plans (decoder.n_modes > 1;
@@ -210,12 +210,12 @@ class DaggerConfig:
     # share of the earlier datasets' training samples each epoch of a round trains on, beside all of the newest
     # round's (a fresh seeded draw per epoch, the same on every DDP rank and after --resume). 1 = classic DAgger
     # aggregation (every sample every epoch). 0.25 cut the default recipe's two rounds from 3,496 to 1,520 steps
-    # (28.6 min from nothing) but drove 7.7 / 6.6 DS worse on `occlusion` at seeds 0 / 1 (README, session 36)
+    # (28.6 min from nothing) but drove 7.7 / 6.6 DS worse on `occlusion` at seeds 0 / 1 (results, session 36)
     replay: float = 1.0
     lr_scale: float = 0.3  # peak LR of a round = optim.lr * lr_scale (warm start from the previous best.pt)
     # the rounds' loss.start_weight (None = the same as behaviour cloning's), to weigh the restarts up only once
     # the planner has learned to see what it must wait for. 4 with route_priority=1: D2P - single on `occlusion`
-    # +7.02 / -3.43 at seeds 0 / 1, D2P's own planners crashing into each other (README, session 41); off by default
+    # +7.02 / -3.43 at seeds 0 / 1, D2P's own planners crashing into each other (results, session 41); off by default
     start_weight: float | None = None
     ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's
     # temporal ensembling (d2p_rl.imitation.ensemble); window 1 = its plans as predicted
@@ -267,12 +267,12 @@ class ImitateConfig:
     # probability that a training sample's speed input reads 0 (imitation/augment.py): the planner must also
     # read its motion from the raster history instead of copying its own speed (the inertia problem of
     # speed-conditioned imitation, Codevilla et al. 2019; ChauffeurNet's past-motion dropout). 0 = off
-    # (0.5 and 0.2 drove 14-17 DS worse, standing still: README, session 19).
+    # (0.5 and 0.2 drove 14-17 DS worse, standing still: results, session 19).
     speed_dropout: float = 0.0
     # probability that a training sample whose rasters draw a road user of the data's counterfactual kind
     # (`collect counterfactual=vrus`) has every one of that kind erased from both streams and is trained on the
     # expert's plan as if they were not there (cf_waypoints; imitation/augment.py): the same speed and route
-    # with two labels, so the planner must read those road users (README, session 30). 0 = off
+    # with two labels, so the planner must read those road users (results, session 30). 0 = off
     counterfactual_rate: float = 0.0
     # decay per optimiser step of a moving average of the weights (imitation/ema.py), which validation scores,
     # best.pt stores and the DAgger rounds drive; 0 = off (0.998: a window of ~500 steps)
@@ -281,7 +281,7 @@ class ImitateConfig:
     # of a valid message) with all of that kind erased from both rasters, and reports how far the plan moves:
     # val/response/<kind> (the ego raster shows one) and val/response/<kind>_rsu_only [m], as `d2p-rl probe` does
     # in closed loop. A planner that never learns to brake for pedestrians shows it here within the first epochs
-    # (README, session 37: decided by the weight init). "" = off
+    # (results, session 37: decided by the weight init). "" = off
     val_response: str = "vrus"
     device: str = "auto"  # "auto", "cpu" or "cuda"
     threads: int = 0  # torch intra-op threads (0 = torch's default)
@@ -636,7 +636,7 @@ def plan_response(planner: nn.Module, obs: Mapping[str, torch.Tensor], plan: tor
 
     Returns the plan change (n,) [m] (mean L2 over the waypoints, as ``d2p-rl probe`` measures in closed loop) and
     (n,) bool whether the ego raster itself shows one (else only the RSU's does). Imitation can fit the expert
-    closely while its plans ignore pedestrians entirely (README, sessions 30 and 36); this makes that visible.
+    closely while its plans ignore pedestrians entirely (results, sessions 30 and 36); this makes that visible.
     """
     ego = shows_kind(obs["bev"], S.EGO_CHANNELS, kind)  # (B,)
     shown = ego | (shows_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind) & rsu_link(obs)[0])  # (B,)

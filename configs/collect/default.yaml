@@ -9,7 +9,7 @@ scenarios: [occluded_crossing, unprotected_left, vru_emerging, right_turn_vru, d
 env:
   n_vehicles: 3
   duration: 25.0
-  vru_margin: 1.0  # [m] seen pedestrians and cyclists drawn 1 m larger: a 0.6 m pedestrian is 6-9 pixels, not one (README, sessions 34-35; the checkpoint records it)
+  vru_margin: 1.0  # [m] seen pedestrians and cyclists drawn 1 m larger: a 0.6 m pedestrian is 6-9 pixels, not one (results, sessions 34-35; the checkpoint records it)
 latency_ms: [0, 200, 400, 600]
 packet_loss: [0.0, 0.2]
 pose_noise: [0.0, 0.6]

@@ -2,7 +2,7 @@
 # hidden from the vehicles and the RSU sees it), with the contrast plan (`contrast_gap`, needed by
 # `loss.contrast_weight`) and stop perturbations (restarts from standstill, session 32). Its own seed (33): none of
 # its env seeds is one of the default dataset's or a benchmark route's (tests/imitation/test_collect.py).
-# Used beside the default data as `extra_data` (README, session 33): one epoch of fine-tuning with it makes the RSU
+# Used beside the default data as `extra_data` (results, session 33): one epoch of fine-tuning with it makes the RSU
 # worth +7.52 DS to D2P on `occlusion` over four seeds (+3.47 with the same amount of the default mix) and puts D2P
 # 6.12 DS above `single` fine-tuned the same way (SE 1.85), D2P's own DS unchanged and `single` 1.7 lower; with
 # another fine-tune seed at two of the four bases the gap is 4.63 (SE 1.72).

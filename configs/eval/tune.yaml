@@ -1,5 +1,5 @@
 # Tuning benchmark: 12 seeds x 6 scenarios = 72 episodes (216 routes with 3 vehicles), seeds 30000-30011, disjoint
-# from every other benchmark here: for choosing deployment settings (e.g. the temporal ensemble: README,
+# from every other benchmark here: for choosing deployment settings (e.g. the temporal ensemble: results,
 # sessions 10 and 18) without touching the held-out default / full / occlusion routes.
 routes:
 - {scenario: occluded_crossing, seed: 30000}

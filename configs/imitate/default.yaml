@@ -1,15 +1,15 @@
 # The D2P planner trained by imitation on the default expert dataset (configs/collect/default.yaml, collected
 # first unless --data is given), then evaluated in closed loop. Aimed at <= 30 minutes on the 2-core CPU, dataset
 # included: the paper's D2P (`model=[default]`) took 29.6 min from nothing on the AVX2-only box on a fast day (fp32,
-# ~280-300 training samples/s with the allocator tuned, d2p_rl/runtime.py: README session 21) and 37.1 min on a slow
+# ~280-300 training samples/s with the allocator tuned, d2p_rl/runtime.py: results, session 21) and 37.1 min on a slow
 # one (session 34); this recipe trains at ~210 samples/s there: 35.5 min given the data plus 3.2 min of collection.
 # Session 43 (the late merge on uint8, one merge per step: a step 0.86x the time): 31.9 min from nothing at seed 1,
 # 36.6 min at seed 0 on a day whose box collected the same episodes 1.23x slower.
 # D2P with the RSU's objects also merged into the ego stream's raster (configs/model/d2p_late.yaml): the only
 # variant whose plans follow a pedestrian only the RSU shows (`d2p-rl probe`), +5.33 / +11.19 DS over `single` on
-# `occlusion` at seeds 0 / 1 (README, session 35); `model=[default]` is the paper's D2P.
+# `occlusion` at seeds 0 / 1 (results, session 35); `model=[default]` is the paper's D2P.
 # With the auxiliary ego-occupancy head (configs/model/ego_aux.yaml): the ego tokens must also say where the
-# pedestrians are, so neither init tried (seeds 0, 2) leaves the planner blind to them (README, session 38:
+# pedestrians are, so neither init tried (seeds 0, 2) leaves the planner blind to them (results, session 38:
 # seed 2 from 61.69 to 76.40 on `occlusion`, seed 0 80.72 -> 77.92; `single` gets the same head).
 model: [default, d2p_late, ego_aux]
 data: default
@@ -30,10 +30,10 @@ loss:
   router_anneal_steps: 1000
   lambda_moe: 0.01
   # starts from standstill and stops (losses.keyframes, ~17 % of the samples) weigh 3x: the copycat
-  # planner otherwise stays stopped and brakes late (README, session 14: full +9.29 / +1.78 over 2 seeds)
+  # planner otherwise stays stopped and brakes late (results, session 14: full +9.29 / +1.78 over 2 seeds)
   keyframe_weight: 3.0
   # plans that brake or speed up by >= 3 m/s (~32 % of the samples with the starts and stops) are keyframes
-  # too (README, session 21: full +1.86 / +7.57 paired over seeds 0 / 1, default +1.95 / +4.82)
+  # too (results, session 21: full +1.86 / +7.57 paired over seeds 0 / 1, default +1.95 / +4.82)
   keyframe_speed_change: 3.0  # [m/s]
 eval_config: default
 eval_benchmark: default
@@ -43,9 +43,9 @@ eval_workers: 2
 # 25.1-29.3 min from nothing on a machine with native bf16 (sessions 8-9, same computation; 37.3 min in
 # session 5), 33.9 min on an AVX2-only one (fp32, session 10). A
 # cheaper recipe (3 BC epochs, rounds of 80 episodes trained 1 epoch at lr x 0.5, 28.8 min in session 6)
-# drove worse: held-out full DS 67.03 vs 71.73, paired -4.70 (SE 2.37), crashes 130 vs 75 (README).
+# drove worse: held-out full DS 67.03 vs 71.73, paired -4.70 (SE 2.37), crashes 130 vs 75 (results).
 # So did shorter rounds on all the new data and a quarter of the old (dagger.replay=0.25, 28.6 min from nothing):
-# occlusion -7.71 / -6.59 DS at seeds 0 / 1, crashes 50 -> 74 / 31 -> 66 (README, session 36).
+# occlusion -7.71 / -6.59 DS at seeds 0 / 1, crashes 50 -> 74 / 31 -> 66 (results, session 36).
 dagger:
   rounds: 2
   episodes: 60

@@ -19,9 +19,9 @@ loss:
   router_anneal_steps: 1000
   lambda_moe: 0.01
   # starts from standstill and stops (losses.keyframes, ~17 % of the samples) weigh 3x: the copycat
-  # planner otherwise stays stopped and brakes late (README, session 14: full +9.29 / +1.78 over 2 seeds)
+  # planner otherwise stays stopped and brakes late (results, session 14: full +9.29 / +1.78 over 2 seeds)
   keyframe_weight: 3.0
-  # as default.yaml: plans that brake or speed up by >= 3 m/s are keyframes too (measured for D2P, README session 21)
+  # as default.yaml: plans that brake or speed up by >= 3 m/s are keyframes too (measured for D2P, results, session 21)
   keyframe_speed_change: 3.0  # [m/s]
 eval_config: default
 eval_benchmark: default

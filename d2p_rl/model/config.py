@@ -277,7 +277,7 @@ class RoadAuxConfig:
     cells in the default) hold the RSU's current-frame objects of ``channels``, warped into the ego frame with
     the observed ``rsu_pose``. Trained by ``loss.road_aux_weight`` (imitation only; the planning path ignores it).
 
-    Why: the road stream trained on the plan loss alone does not carry a pedestrian the RSU sees (README,
+    Why: the road stream trained on the plan loss alone does not carry a pedestrian the RSU sees (results,
     sessions 7 and 11: one 1 m pixel in 4 m, then 6 m cells); auxiliary BEV perception losses on the fused
     features are what make end-to-end planners keep objects in their tokens (TransFuser, Chitta et al. 2022).
     """
@@ -296,7 +296,7 @@ class EgoAuxConfig:
     ``late`` the raster with the RSU's objects merged in). Trained by ``loss.ego_aux_weight`` (imitation only;
     the planning path ignores it).
 
-    Why: whether the plan reacts to a pedestrian in the ego raster at all depends on the weight init (README,
+    Why: whether the plan reacts to a pedestrian in the ego raster at all depends on the weight init (results,
     session 37: 2 of 5 seeds ignore them after behaviour cloning). The tokenizer pools 4 x 4 cells by attention
     that starts uniform, so a pedestrian reaches the tokens diluted and the plan loss alone may never pull it
     out. Asking the tokens to say where the objects are gives every init that gradient (an auxiliary BEV

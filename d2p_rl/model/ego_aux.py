@@ -2,7 +2,7 @@
 (``PlannerConfig.ego_aux``).
 
 Whether the imitation-trained planner's plan reacts to a pedestrian in its own raster at all is decided by its
-weight init during behaviour cloning: at 2 of 5 seeds it hardly moves when every pedestrian is erased (README,
+weight init during behaviour cloning: at 2 of 5 seeds it hardly moves when every pedestrian is erased (results,
 session 37). The tokenizer pools the 4 x 4 cells of its map by attention that starts uniform, so a pedestrian
 (a few pixels of one 6 m cell) reaches the tokens diluted, and the plan loss alone need not pull it out. This
 head asks the ego tokens, exactly as they enter the decoder, to say which cells of the ego motion grid hold the

@@ -28,10 +28,10 @@ def raster_to_float(x: torch.Tensor, channels_last: bool = True) -> torch.Tensor
 
     With ``channels_last`` (for a raster a conv reads) the result is laid out channels-last in memory
     (``(..., H, W, C)``; the shape stays ``(..., C, H, W)``): oneDNN runs the BEV encoders' 4 x 4 patch convs
-    about 2x faster on it, forward and backward, than on NCHW (README, session 39). From an NCHW raster (the
+    about 2x faster on it, forward and backward, than on NCHW (results, session 39). From an NCHW raster (the
     env's observations) that is a transposing copy, about 4x the plain one; a batch gathered from the
     in-RAM training frames already is channels-last in memory (``imitation.dataset._frame_store``) and
-    converts with a plain copy (README, session 40). Layers that are only resampled (the RSU objects the late
+    converts with a plain copy (results, session 40). Layers that are only resampled (the RSU objects the late
     fusions warp) take the plain layout, which ``grid_sample`` reads without a copy.
     """
     device = x.device.type

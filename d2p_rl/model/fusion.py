@@ -19,7 +19,7 @@ part: pose warp onwards). Picked by ``PlannerConfig.fusion`` from :data:`FUSIONS
   does (an object the RSU sees and the ego does not is drawn where the ego would see it), besides the road
   stream fused at the planning stage. Our rasters are object-level (the paper's RSU sends LiDAR BEV
   features), so a pedestrian the RSU sees is one 1 m pixel that the road stream's 4 m cells and 4 purified
-  channels dilute; merged, it reaches the ego stream at full resolution. Measured in session 11 (README): it
+  channels dilute; merged, it reaches the ego stream at full resolution. Measured in session 11 (results): it
   leans on the RSU more than ``planning`` but drives no better (``full`` -3.72 DS, SE 1.85).
 - ``none``: the ego stream alone (single-agent baseline).
 
@@ -110,7 +110,7 @@ class Stream(nn.Module):
         f = self.purify(self.encoder(x))  # (B, T, C', h, w)
         # concatenated channels-last, (B, T, h, w, C) in memory: the MotionNetwork's transpose to (B, C, T, h, w)
         # is then a channels_last_3d view, on which oneDNN runs its Conv3d stack about 2.5x faster, forward
-        # and backward, than on the contiguous layout (README, session 39); the cat copies anyway
+        # and backward, than on the contiguous layout (results, session 39); the cat copies anyway
         occ = self.occupancy(x)  # (B, T, n_occ, h, w)
         y = torch.cat([f.movedim(2, -1), occ.movedim(2, -1)], dim=-1)  # (B, T, h, w, C' + n_occ)
         return y.movedim(-1, 2)  # (B, T, C' + n_occ, h, w), a view
@@ -259,7 +259,7 @@ class ObjectMerge(nn.Module):
     (:func:`~d2p_rl.model.warp.nearest_source_index`) and the object merge runs on uint8 before the one float
     conversion; only the velocities of the RSU-only pixels (a few percent of the raster) are rotated in float.
     The result is ``grid_sample``'s float merge bit for bit at a quarter of the memory traffic: on the 2-core
-    CPU at batch 64 the merge went from 49 to 29 ms and a training step from 259 to 223 ms (README, session 43).
+    CPU at batch 64 the merge went from 49 to 29 ms and a training step from 259 to 223 ms (results, session 43).
     It also runs under bf16 autocast, where the float merge failed (``grid_sample`` autocasts to fp32).
     """
 

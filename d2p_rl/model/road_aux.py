@@ -2,7 +2,7 @@
 
 The planner's road tokens are the only place the decoder can learn of a road user that the ego's own sensor
 does not see (the pedestrian behind a parked car of ``ghost_pedestrian``). Trained on the plan loss alone,
-the road stream does not keep such a pedestrian (README, sessions 7 and 11). This head asks the road tokens,
+the road stream does not keep such a pedestrian (results, sessions 7 and 11). This head asks the road tokens,
 exactly as they enter the decoder, to say which cells of the ego motion grid hold the RSU's current-frame
 objects: a linear read-out, so the tokens themselves must carry them (an auxiliary BEV perception loss in the
 spirit of TransFuser, Chitta et al. 2022). The target is built from the same observation the planner reads:

@@ -158,7 +158,7 @@ def test_raster_to_float_converts_once_to_the_autocast_dtype():
 
 
 def test_rasters_reach_the_convs_channels_last():
-    """The layout the encoders' and MotionNetworks' oneDNN convs are fast on (README, session 39): the float
+    """The layout the encoders' and MotionNetworks' oneDNN convs are fast on (results, session 39): the float
     raster is channels-last per frame, the [features; occupancy] maps are channels_last_3d once transposed to
     the Conv3d layout, and the values are those of the plain layout."""
     from d2p_rl.model.encoder import raster_to_float

@@ -22,8 +22,8 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from contextlib import nullcontext
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -841,11 +841,19 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     if init is not None and not init.is_file():
         raise ConfigError(f"init={cfg.init!r}: no such checkpoint file (a planner's best.pt or last.pt)")
     main = init_distributed(_device(cfg.device)).main  # joined before collecting: the ranks wait for rank 0
-    roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main),
-             *(Path(x) for x in cfg.extra_data)]
+    t_run = time.perf_counter()
+    timing: dict[str, Any] = {}
+    with _phase(timing, "collect_s"):
+        roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main),
+                 *(Path(x) for x in cfg.extra_data)]
+    if data is not None:
+        del timing["collect_s"]  # given, not collected
     rounds = cfg.dagger.rounds
+    timing.update({"fit_s": [None] * (rounds + 1), "dagger_collect_s": [None] * rounds})
     if rounds == 0:
-        return _fit(cfg, out, roots, resume is not None, init=init)
+        with _phase(timing["fit_s"], 0):
+            summary = _fit(cfg, out, roots, resume is not None, init=init)
+        return _finish(summary, timing, t_run, out, main)
     if main:
         out.mkdir(parents=True, exist_ok=True)  # --data given: nothing has created RUN yet
         (out / "config.yaml").write_text(to_yaml(cfg))
@@ -853,19 +861,58 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     for r in range(rounds + 1):
         rdir = out if r == rounds else out / f"round_{r}"
         if r > 0:
-            roots.append(_dagger_data(cfg, out, r, init, main))
+            with _phase(timing["dagger_collect_s"], r - 1):
+                roots.append(_dagger_data(cfg, out, r, init, main))
         if r < rounds and (rdir / "summary.json").is_file():
             init = rdir / "best.pt"  # a finished round of a resumed run
             continue
         rcfg = cfg if r == 0 else _round_config(cfg)
-        summary = _fit(rcfg, rdir, roots, resume is not None and (rdir / "last.pt").is_file(), init=init,
-                       final=r == rounds, run_cfg=cfg if r == rounds else None,
-                       replay=cfg.dagger.replay if r > 0 else 1.0)
+        with _phase(timing["fit_s"], r):
+            summary = _fit(rcfg, rdir, roots, resume is not None and (rdir / "last.pt").is_file(), init=init,
+                           final=r == rounds, run_cfg=cfg if r == rounds else None,
+                           replay=cfg.dagger.replay if r > 0 else 1.0)
         init = rdir / "best.pt"
     summary["dagger"] = {"rounds": rounds, "datasets": [str(p) for p in roots]}
+    return _finish(summary, timing, t_run, out, main)
+
+
+@contextmanager
+def _phase(timing: dict | list, key: str | int) -> Iterator[None]:
+    """Record the wall time [s] of the ``with`` body in ``timing[key]`` (not when it raises)."""
+    t = time.perf_counter()
+    yield
+    timing[key] = time.perf_counter() - t
+
+
+def _finish(summary: dict, timing: dict[str, Any], t_run: float, out: Path, main: bool) -> dict:
+    """Add the run's wall-time breakdown to ``summary`` (``timing``: the expert collection ``collect_s`` when this
+    call collected it, each training's ``fit_s`` (validation, checkpoints and, for the last, the specialisation report
+    and the closing evaluation included; ``eval.wall_s`` is that evaluation alone), each DAgger round's
+    ``dagger_collect_s``, ``total_s``; the training of a round a resumed run found finished is ``None``; the time
+    of a phase is what this call spent on it, so a resumed run's is only its own part), print it and write
+    ``RUN/summary.json``. Issue 5 times the recipe from nothing: this says where the time went."""
+    timing["total_s"] = time.perf_counter() - t_run
+    summary["timing"] = timing
     if main:
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        print(timing_line(timing, summary.get("eval", {}).get("wall_s")))
     return summary
+
+
+def timing_line(timing: Mapping[str, Any], eval_s: float | None = None) -> str:
+    """One line: the run's wall time and its phases (``_finish``), e.g. for the console at the end of a run."""
+    def sec(x: float | None) -> str:
+        return "skipped" if x is None else f"{x:.0f} s"
+
+    parts = [f"collection {sec(timing['collect_s'])}"] if "collect_s" in timing else []
+    for r, fit in enumerate(timing["fit_s"]):
+        if r > 0:
+            parts.append(f"DAgger {r} collection {sec(timing['dagger_collect_s'][r - 1])}")
+        name = "training" if len(timing["fit_s"]) == 1 else "behaviour cloning" if r == 0 else f"round {r}"
+        parts.append(f"{name} {sec(fit)}")
+    if eval_s is not None:
+        parts.append(f"closing evaluation {eval_s:.0f} s (in the last)")
+    return f"imitate: {timing['total_s'] / 60:.1f} min in all: " + ", ".join(parts)
 
 
 def _round_config(cfg: ImitateConfig) -> ImitateConfig:
@@ -1105,7 +1152,9 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         if final and (out / "best.pt").is_file():
             summary["specialisation"] = specialisation_report(out, last_val, n_experts)
         if final and cfg.eval_benchmark and (out / "best.pt").is_file():
+            t_eval = time.perf_counter()
             summary["eval"] = closed_loop_eval(cfg, out / "best.pt", out / "eval")
+            summary["eval"]["wall_s"] = time.perf_counter() - t_eval
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if dist.is_initialized():
         dist.barrier()

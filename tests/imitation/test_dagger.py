@@ -12,7 +12,7 @@ from d2p_rl.envs import POLICIES, V2XParallelEnv
 from d2p_rl.imitation.collect import CollectConfig, DriverMix, collect, episode_spec
 from d2p_rl.imitation.dataset import ROUTE_BLOCK, ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.policy import PlannerPolicy
-from d2p_rl.imitation.train import ImitateConfig, epoch_train_indices, imitate
+from d2p_rl.imitation.train import ImitateConfig, epoch_train_indices, imitate, timing_line
 
 
 @pytest.fixture()
@@ -121,6 +121,11 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
               "metrics.csv", "summary.json", "config.yaml"):
         assert (tmp_path / f).is_file(), f
     assert summary["dagger"]["datasets"] == [str(tmp_path / "data"), str(tmp_path / "dagger_1")]
+    # where the time went, phase by phase: they add up to no more than the whole run
+    timing = summary["timing"]
+    assert timing == json.loads((tmp_path / "summary.json").read_text())["timing"]
+    phases = [timing["collect_s"], *timing["fit_s"], *timing["dagger_collect_s"]]
+    assert len(phases) == 4 and all(p > 0 for p in phases) and sum(phases) <= timing["total_s"]
     manifest = json.loads((tmp_path / "dagger_1" / "manifest.json").read_text())
     assert manifest["config"]["driver"] == str(tmp_path / "round_0" / "best.pt")
     # dagger.ensemble reached it
@@ -137,6 +142,8 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
         (tmp_path / f).unlink()
     again = imitate(cfg, resume=tmp_path)
     assert (tmp_path / "round_0" / "best.pt").stat().st_mtime_ns == mtime
+    assert again["timing"]["fit_s"][0] is None and again["timing"]["fit_s"][1] > 0  # round 0 was finished
+    assert "behaviour cloning skipped" in timing_line(again["timing"])
     assert (tmp_path / "best.pt").is_file() and again["train_samples"] == summary["train_samples"]
     # --data given and RUN does not exist yet: the run creates it
     # (with dagger.replay: each epoch of the round trains on all new samples and half of the earlier ones;

@@ -1,5 +1,6 @@
 """Imitation training: end-to-end tiny run, overfitting, resume == uninterrupted, DDP gradients, checkpoints."""
 
+import json
 import os
 import socket
 from dataclasses import replace
@@ -27,6 +28,7 @@ from d2p_rl.imitation.train import (
     plan_response,
     resolve_precision,
     scenario_weight_table,
+    timing_line,
     validate,
 )
 from d2p_rl.model import build_planner, load_planner_config
@@ -55,6 +57,11 @@ def test_tiny_run_writes_checkpoints_and_metrics(data, tmp_path):
         assert key in ckpt, key
     assert ckpt["step"] == summary["steps"] == 3
     assert ckpt["kmeans_centres"].shape[0] == 6
+    # the wall-time breakdown: the data was given (no collection), one training, the whole run at least as long
+    timing = json.loads((tmp_path / "summary.json").read_text())["timing"]
+    assert "collect_s" not in timing and timing["dagger_collect_s"] == []
+    assert len(timing["fit_s"]) == 1 and 0 < timing["fit_s"][0] <= timing["total_s"]
+    assert timing_line(timing).startswith("imitate: ") and "training" in timing_line(timing)
 
 
 def test_a_planner_with_several_plans_trains_and_logs_its_modes(data, tmp_path):

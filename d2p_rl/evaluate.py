@@ -32,7 +32,7 @@ from tqdm import tqdm
 from d2p_rl.config import ConfigError, check_choice, check_range, config_root, merge_config, to_dict, to_yaml
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.core import COUNT_KEYS
-from d2p_rl.envs.policies import POLICIES
+from d2p_rl.envs.policies import POLICIES, MixedPolicy
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
 from d2p_rl.imitation.ensemble import EnsembleConfig
@@ -65,14 +65,22 @@ class EvalConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)  # trained planners only (--checkpoint)
+    # a policy name (d2p_rl.envs.POLICIES) that drives every connected vehicle but `vehicle_0` (each scenario's
+    # subject), which the evaluated policy or checkpoint then drives alone: "" = it drives them all. With traffic
+    # the rows and scores are `vehicle_0`'s only: what one planner makes of what it sees, without the crashes
+    # between copies of itself that do not coordinate (envs.policies.MixedPolicy)
+    traffic: str = ""
 
     def __post_init__(self) -> None:
         check_range("episodes", self.episodes, 1)
         check_range("workers", self.workers, 1)
         check_choice("policy", self.policy, list(POLICIES))
+        if self.traffic:
+            check_choice("traffic", self.traffic, list(POLICIES))
 
 
 SEED_STRIDE = 100_003  # seed offset between repetitions of a route
+TESTED_VEHICLE = "vehicle_0"  # the one the evaluated policy drives with EvalConfig.traffic set
 
 
 def load_benchmark(source: str) -> Benchmark:
@@ -107,13 +115,16 @@ PolicyFactory = Callable[[], Any]
 
 
 def run_route(job: dict) -> list[dict]:
-    """One benchmark episode; returns one row per vehicle route (or one failed row)."""
+    """One benchmark episode; returns one row per vehicle route (`vehicle_0`'s only with traffic; or one failed row)."""
     from d2p_rl.envs import parallel_env
 
     base = {"scenario": job["scenario"], "seed": job["seed"], "episode": job["episode"]}
     try:
         env = parallel_env(channel=job["channel"], **{**job["env"], "scenario": job["scenario"]})
         policy = job["policy_factory"]()
+        tested = {TESTED_VEHICLE} if job["traffic"] else None  # None: the policy drives every vehicle
+        if tested is not None:
+            policy = MixedPolicy(policy, POLICIES[job["traffic"]](), tested)
         obs, _ = env.reset(seed=job["seed"])
         policy.reset(env)
         comm = []
@@ -123,6 +134,8 @@ def run_route(job: dict) -> list[dict]:
                 comm.append(infos["rsu_0"]["comm_rate"])
         rows = []
         for a, v in env.vehicles.items():
+            if tested is not None and a not in tested:
+                continue
             sc = v.score
             rows.append({**base, "vehicle": a, "ds": sc.ds, "rc": sc.rc, "is": sc.infraction_score,
                          "status": sc.status, "distance_m": sc.distance_driven, "time_s": sc.time_s,
@@ -203,7 +216,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     bench = load_benchmark(cfg.benchmark)
     env, channel = resolve_env(cfg, bench)
     jobs = [{"scenario": r.scenario, "seed": r.seed + e * SEED_STRIDE, "episode": e, "env": env,
-             "channel": channel, "policy_factory": policy_factory}
+             "channel": channel, "policy_factory": policy_factory, "traffic": cfg.traffic}
             for e in range(cfg.episodes) for r in bench.routes]
     rows: list[dict] = []
     t0 = time.perf_counter()
@@ -220,7 +233,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     summary = summarise(rows)
     summary.update({"benchmark": cfg.benchmark, "policy": label or cfg.policy, "episodes": cfg.episodes,
                     "n_vehicles": env["n_vehicles"], "wall_s": time.perf_counter() - t0,
-                    "channel": channel, "ensemble": _ensemble_of(policy_factory)})
+                    "channel": channel, "ensemble": _ensemble_of(policy_factory), "traffic": cfg.traffic or None})
     print_table(summary)
     if out is not None:
         out = Path(out)

@@ -53,6 +53,29 @@ class RoutePolicy:
         return out
 
 
+class MixedPolicy:
+    """``tested`` drives the vehicles in ``tested_agents``, ``traffic`` every other connected vehicle.
+
+    Evaluating one learned planner among scripted drivers (``d2p-rl evaluate traffic=expert``, as CARLA's
+    leaderboard puts one agent in scripted traffic) separates what the planner does with what it sees from how
+    several copies of it coordinate with each other. Each policy sees only its own vehicles' observations, and only
+    its actions for them are kept (the scripted policies plan for every live vehicle)."""
+
+    def __init__(self, tested: Policy, traffic: Policy, tested_agents: frozenset[str] | set[str]) -> None:
+        self.tested, self.traffic, self.tested_agents = tested, traffic, frozenset(tested_agents)
+
+    def reset(self, env) -> None:
+        self.tested.reset(env)
+        self.traffic.reset(env)
+
+    def act(self, env, observations: dict) -> dict[str, np.ndarray]:
+        own = {a: o for a, o in observations.items() if a in self.tested_agents}
+        rest = {a: o for a, o in observations.items() if a not in self.tested_agents}
+        actions = {a: w for a, w in self.traffic.act(env, rest).items() if a not in self.tested_agents}
+        actions.update({a: w for a, w in self.tested.act(env, own).items() if a in self.tested_agents})
+        return actions
+
+
 def _expert() -> Policy:
     from d2p_rl.envs.expert import ExpertPolicy
 

@@ -70,3 +70,44 @@ def test_expert_beats_route_and_idle_and_is_deterministic(tmp_path):
     ds = {p: evaluate(cfg, policy=p)["ds"] for p in ("expert", "route", "idle")}
     assert ds["expert"] > ds["route"] and ds["expert"] > ds["idle"]
     assert evaluate(cfg, policy="expert")["ds"] == ds["expert"]
+
+
+def test_mixed_policy_gives_each_policy_its_own_vehicles_only():
+    from d2p_rl.envs import POLICIES, parallel_env
+    from d2p_rl.envs.policies import MixedPolicy
+
+    seen = []
+
+    class Recording:
+        def reset(self, env):
+            pass
+
+        def act(self, env, obs):
+            seen.append(set(obs))
+            return POLICIES["idle"]().act(env, obs)  # an action for every live vehicle: the mix keeps its own
+
+    env = parallel_env(n_vehicles=3, scenario="occluded_crossing")
+    obs, _ = env.reset(seed=3)
+    route = POLICIES["route"]()
+    mixed = MixedPolicy(Recording(), route, {"vehicle_0"})
+    mixed.reset(env)
+    actions = mixed.act(env, obs)
+    assert seen == [{"vehicle_0"}]
+    assert set(actions) == {"vehicle_0", "vehicle_1", "vehicle_2"}
+    assert not actions["vehicle_0"].any()  # idle: every waypoint at the ego
+    reference = route.act(env, obs)
+    for a in ("vehicle_1", "vehicle_2"):
+        assert (actions[a] == reference[a]).all() and actions[a].any()
+
+
+def test_traffic_drives_the_others_and_scores_vehicle_0_only(tmp_path):
+    cfg = merge_config(EvalConfig, {"benchmark": "smoke", "workers": 1, "traffic": "expert"})
+    summary = evaluate(cfg, policy="idle", out=tmp_path)
+    rows = list(csv.DictReader((tmp_path / "routes.csv").read_text().splitlines()))
+    assert [r["vehicle"] for r in rows] == ["vehicle_0", "vehicle_0"]  # 2 episodes, the tested vehicle's rows
+    assert summary["n_routes"] == 2 and summary["traffic"] == "expert"
+    # idle brakes from its initial 7-8.5 m/s to a stop among the experts; driving, the expert covers ~40 m in the 6 s
+    assert all(float(r["distance_m"]) < 10.0 for r in rows)
+    assert evaluate(merge_config(EvalConfig, {"benchmark": "smoke", "workers": 1}), policy="idle")["traffic"] is None
+    with pytest.raises(ConfigError, match="traffic='teleport'"):
+        merge_config(EvalConfig, {"traffic": "teleport"})

@@ -122,7 +122,7 @@ def run_route(job: dict) -> list[dict]:
     try:
         env = parallel_env(channel=job["channel"], **{**job["env"], "scenario": job["scenario"]})
         policy = job["policy_factory"]()
-        tested = {TESTED_VEHICLE} if job["traffic"] else None  # None: the policy drives every vehicle
+        tested = {TESTED_VEHICLE} if job.get("traffic") else None  # None: the policy drives every vehicle
         if tested is not None:
             policy = MixedPolicy(policy, POLICIES[job["traffic"]](), tested)
         obs, _ = env.reset(seed=job["seed"])

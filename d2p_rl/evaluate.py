@@ -195,7 +195,11 @@ def print_table(summary: dict) -> None:
         row(name, b)
     print("-" * len(head))
     row("all", summary)
-    row("vehicle_0 only", summary["vehicle_0"])
+    if summary.get("traffic"):
+        print(f"traffic: {summary['traffic']} drives every connected vehicle but {TESTED_VEHICLE}; the rows are "
+              f"{TESTED_VEHICLE}'s")
+    else:
+        row("vehicle_0 only", summary["vehicle_0"])
     if summary["n_failed"]:
         print(f"{summary['n_failed']} route(s) failed: see routes.csv")
     if summary.get("ensemble"):

@@ -843,11 +843,9 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     main = init_distributed(_device(cfg.device)).main  # joined before collecting: the ranks wait for rank 0
     t_run = time.perf_counter()
     timing: dict[str, Any] = {}
-    with _phase(timing, "collect_s"):
+    with _phase(timing if data is None else {}, "collect_s"):  # recorded only when the data is collected here
         roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main),
                  *(Path(x) for x in cfg.extra_data)]
-    if data is not None:
-        del timing["collect_s"]  # given, not collected
     rounds = cfg.dagger.rounds
     timing.update({"fit_s": [None] * (rounds + 1), "dagger_collect_s": [None] * rounds})
     if rounds == 0:

@@ -80,7 +80,8 @@ class EvalConfig:
 
 
 SEED_STRIDE = 100_003  # seed offset between repetitions of a route
-TESTED_VEHICLE = "vehicle_0"  # the one the evaluated policy drives with EvalConfig.traffic set
+PROTAGONIST = "vehicle_0"  # each scenario's subject (envs.scenarios): its own summary block; with EvalConfig.traffic
+# the one vehicle the evaluated policy drives
 
 
 def load_benchmark(source: str) -> Benchmark:
@@ -122,7 +123,7 @@ def run_route(job: dict) -> list[dict]:
     try:
         env = parallel_env(channel=job["channel"], **{**job["env"], "scenario": job["scenario"]})
         policy = job["policy_factory"]()
-        tested = {TESTED_VEHICLE} if job.get("traffic") else None  # None: the policy drives every vehicle
+        tested = {PROTAGONIST} if job.get("traffic") else None  # None: the policy drives every vehicle
         if tested is not None:
             policy = MixedPolicy(policy, POLICIES[job["traffic"]](), tested)
         obs, _ = env.reset(seed=job["seed"])
@@ -174,8 +175,7 @@ def summarise(rows: list[dict]) -> dict:
     summary["n_failed"] = len(rows) - len(ok)
     summary["per_scenario"] = {s: block([r for r in ok if r["scenario"] == s])
                                for s in sorted({r["scenario"] for r in ok})}
-    protagonists = [r for r in ok if r["vehicle"] == "vehicle_0"]
-    summary["vehicle_0"] = block(protagonists)
+    summary[PROTAGONIST] = block([r for r in ok if r["vehicle"] == PROTAGONIST])
     return summary
 
 
@@ -196,10 +196,10 @@ def print_table(summary: dict) -> None:
     print("-" * len(head))
     row("all", summary)
     if summary.get("traffic"):
-        print(f"traffic: {summary['traffic']} drives every connected vehicle but {TESTED_VEHICLE}; the rows are "
-              f"{TESTED_VEHICLE}'s")
+        print(f"traffic: {summary['traffic']} drives every connected vehicle but {PROTAGONIST}; the rows are "
+              f"{PROTAGONIST}'s")
     else:
-        row("vehicle_0 only", summary["vehicle_0"])
+        row(f"{PROTAGONIST} only", summary[PROTAGONIST])
     if summary["n_failed"]:
         print(f"{summary['n_failed']} route(s) failed: see routes.csv")
     if summary.get("ensemble"):

@@ -1150,9 +1150,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         if final and (out / "best.pt").is_file():
             summary["specialisation"] = specialisation_report(out, last_val, n_experts)
         if final and cfg.eval_benchmark and (out / "best.pt").is_file():
-            t_eval = time.perf_counter()
             summary["eval"] = closed_loop_eval(cfg, out / "best.pt", out / "eval")
-            summary["eval"]["wall_s"] = time.perf_counter() - t_eval
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if dist.is_initialized():
         dist.barrier()
@@ -1223,4 +1221,4 @@ def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path) -> dict:
     ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
                        [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
     s = evaluate_checkpoint(ecfg, checkpoint, out, label=f"checkpoint {checkpoint.name}")
-    return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed")}
+    return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed", "wall_s")}  # wall_s: evaluate's own clock

@@ -10,6 +10,11 @@ per scenario. Two planners on one benchmark share every route's seed, so the pai
 the route-to-route spread that dominates the standard error of each DS on its own. The vehicles of one
 episode share a scene, so the standard error is clustered by episode rather than treating every vehicle as
 independent.
+
+``--outcomes`` adds how the routes ended (``routes.csv``): how many arrived, crashed, stood blocked, timed out or
+deviated, and on how many a connected vehicle was in a collision with another connected vehicle, overall and per
+scenario. Two planners with the same DS can lose it in opposite ways (jams at the give-way line or crashes
+between copies of the planner, results sessions 40-44); the DS alone does not say which.
 """
 
 from __future__ import annotations
@@ -48,12 +53,12 @@ def load_routes(summary: Path, metric: str = "ds") -> dict[tuple[str, ...], dict
     """The ``routes.csv`` beside ``summary`` keyed by (scenario, seed, episode, vehicle); it must hold ``metric``."""
     path = summary.parent / "routes.csv"
     if not path.is_file():
-        raise SystemExit(f"report --paired: no routes.csv beside {summary}")
+        raise SystemExit(f"report: no routes.csv beside {summary} (--paired and --outcomes read it)")
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     missing = [k for k in (*ROUTE_KEY, metric) if rows and k not in rows[0]]
     if missing:
-        raise SystemExit(f"report --paired: {path} lacks the columns {missing}")
+        raise SystemExit(f"report: {path} lacks the columns {missing}")
     return {tuple(r[k] for k in ROUTE_KEY): r for r in rows}
 
 
@@ -115,6 +120,47 @@ def paired_table(items: list[str], metric: str = "ds") -> str:
     return "\n".join(lines)
 
 
+OUTCOMES = ("arrived", "crashed", "blocked", "timeout", "deviated")
+"""The route endings of ``envs.scoring`` (``STATUS`` less ``running``), in the order the outcome table lists them."""
+
+
+def outcome_counts(routes: list[dict[str, str]]) -> dict[str, dict[str, int]]:
+    """Per scenario and overall (``"all"``): routes per ending (``OUTCOMES``), routes that ended in error, the
+    route count, and ``connected``, the routes with a collision between two connected vehicles."""
+    out: dict[str, dict[str, int]] = defaultdict(lambda: dict.fromkeys((*OUTCOMES, "error", "connected", "n"), 0))
+    for r in routes:
+        for name in ("all", r["scenario"]):
+            c = out[name]
+            c["n"] += 1
+            if r.get("error"):
+                c["error"] += 1
+                continue
+            if r["status"] not in OUTCOMES:
+                raise ValueError(f"routes.csv: status {r['status']!r} of {tuple(r[k] for k in ROUTE_KEY)} is not one "
+                                 f"of {list(OUTCOMES)}")
+            c[r["status"]] += 1
+            c["connected"] += float(r.get("collisions_connected") or 0) > 0
+    return dict(out)
+
+
+def outcome_table(items: list[str]) -> str:
+    """Markdown: how each evaluation's routes ended, overall and per scenario (``outcome_counts``)."""
+    lines = [f"| policy | scenario | routes | {' | '.join(OUTCOMES)} | error | connected crash |",
+             "| --- | --- | ---: |" + " ---: |" * (len(OUTCOMES) + 2)]
+    for label, path in (summary_path(i) for i in items):
+        routes = list(load_routes(path, "status").values())
+        try:
+            counts = outcome_counts(routes)
+        except ValueError as err:
+            raise SystemExit(f"report --outcomes: {label}: {err}") from None
+        for scen in ["all", *sorted(k for k in counts if k != "all")]:
+            c = counts[scen]
+            name = "**all**" if scen == "all" else scen
+            lines.append(f"| {label} | {name} | {c['n']} | {' | '.join(str(c[o]) for o in OUTCOMES)} | {c['error']} | "
+                         f"{c['connected']} |")
+    return "\n".join(lines)
+
+
 def table(summaries: dict[str, dict]) -> str:
     """Markdown: one row per (label, scenario) plus the overall row of each label."""
     lines = ["| policy | scenario | routes | DS | RC | IS | completion | collisions |",
@@ -141,8 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--metric", default="ds", choices=["ds", "rc", "is", "mean_speed", "time_s"],
                         help="metric of --paired (mean_speed [m/s] and time_s [s] need evaluations made since they "
                              "were added to routes.csv)")
+    parser.add_argument("--outcomes", action="store_true",
+                        help="add how the routes ended: arrived / crashed / blocked / timeout / deviated, and the "
+                             "routes with a crash between connected vehicles (routes.csv beside each)")
     args = parser.parse_args(argv)
     text = table(load_summaries(args.summaries))
+    if args.outcomes:
+        text += "\n\n" + outcome_table(args.summaries)
     if args.paired:
         text += "\n\n" + paired_table(args.summaries, args.metric)
     print(text)

@@ -76,3 +76,42 @@ def test_paired_metric_missing_from_routes_is_named(tmp_path):
     _write_eval(tmp_path / "other", [("a", 1, "v0", 60.0)])
     with pytest.raises(SystemExit, match=r"lacks the columns \['mean_speed'\]"):
         main([f"base={tmp_path / 'base'}", f"other={tmp_path / 'other'}", "--paired", "--metric", "mean_speed"])
+
+
+def _write_outcomes(folder, rows):
+    """An evaluate output folder whose routes.csv holds (scenario, seed, vehicle, status, connected, error) rows."""
+    import csv
+
+    folder.mkdir()
+    (folder / "summary.json").write_text(json.dumps({"ds": 0.0, "rc": 0.0, "is": 1.0, "n_routes": len(rows)}))
+    with open(folder / "routes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["scenario", "seed", "episode", "vehicle", "ds", "status",
+                                          "collisions_connected", "error"])
+        w.writeheader()
+        for scen, seed, veh, status, connected, err in rows:
+            w.writerow({"scenario": scen, "seed": seed, "episode": 0, "vehicle": veh, "ds": 0.0, "status": status,
+                        "collisions_connected": connected, "error": err})
+
+
+def test_outcomes_count_every_ending_and_the_connected_crashes(tmp_path, capsys):
+    import pytest
+
+    from d2p_rl.report import OUTCOMES, load_routes, outcome_counts
+
+    rows = [("a", 1, "v0", "arrived", 0, ""), ("a", 1, "v1", "crashed", 1, ""), ("a", 2, "v0", "blocked", 0, ""),
+            ("b", 3, "v0", "crashed", 0, ""), ("b", 3, "v1", "timeout", 0, ""), ("b", 4, "v0", "", 0, "boom")]
+    _write_outcomes(tmp_path / "run", rows)
+    counts = outcome_counts(list(load_routes(tmp_path / "run" / "summary.json", "status").values()))
+    assert counts["all"] == {"arrived": 1, "crashed": 2, "blocked": 1, "timeout": 1, "deviated": 0, "error": 1,
+                             "connected": 1, "n": 6}
+    assert counts["b"]["crashed"] == 1 and counts["b"]["connected"] == 0 and counts["b"]["error"] == 1
+    for c in counts.values():  # every route is counted once: one ending or an error
+        assert sum(c[o] for o in OUTCOMES) + c["error"] == c["n"]
+    assert main([f"x={tmp_path / 'run'}", "--outcomes"]) == 0
+    out = capsys.readouterr().out
+    assert "| x | **all** | 6 | 1 | 2 | 1 | 1 | 0 | 1 | 1 |" in out
+    assert "| x | b | 3 | 0 | 1 | 0 | 1 | 0 | 1 | 0 |" in out
+
+    _write_outcomes(tmp_path / "odd", [("a", 1, "v0", "flying", 0, "")])
+    with pytest.raises(SystemExit, match=r"status 'flying'.*arrived"):
+        main([f"odd={tmp_path / 'odd'}", "--outcomes"])

@@ -115,3 +115,11 @@ def test_outcomes_count_every_ending_and_the_connected_crashes(tmp_path, capsys)
     _write_outcomes(tmp_path / "odd", [("a", 1, "v0", "flying", 0, "")])
     with pytest.raises(SystemExit, match=r"status 'flying'.*arrived"):
         main([f"odd={tmp_path / 'odd'}", "--outcomes"])
+
+
+def test_outcomes_are_the_scorers_route_endings():
+    """report stays light (no env import), so it spells the endings out; they must be envs.scoring's."""
+    from d2p_rl.envs.scoring import STATUS
+    from d2p_rl.report import OUTCOMES
+
+    assert set(OUTCOMES) == set(STATUS) - {"running"} and len(OUTCOMES) == len(set(OUTCOMES))

@@ -126,6 +126,11 @@ class CollectConfig:
     driver_mix: float = 0.3  # DAgger: probability that a vehicle's segment (perturb.segment) is driven by `policy`
     driver_ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # DAgger: the
     # driver's temporal ensembling (window 1: its plans as predicted); it plans only the segments it drives
+    # DAgger: probability per vehicle and episode that the driver reads that vehicle's observations without the RSU
+    # message (rsu_valid = 0) while the recorded frames keep it: the rounds then also visit the states the planner's
+    # ego-only mode drives into (results, session 45: D2P's rounds, driven with the RSU, lift its ego-only driving
+    # half as much as single's). 0 = the driver sees what is recorded
+    driver_rsu_dropout: float = 0.0
     workers: int = 1  # episodes rolled out in parallel by this many spawned processes (1 thread each); the data
     # does not depend on it: episode i is a function of (seed, i)
 
@@ -157,6 +162,7 @@ class CollectConfig:
                                   "policy's plan from the same state without those road users")
             counterfactual_policy(self.policy, self.counterfactual)  # fails here on a policy that cannot ignore
         check_range("driver_mix", self.driver_mix, 0.0, 1.0)
+        check_range("driver_rsu_dropout", self.driver_rsu_dropout, 0.0, 1.0)
         check_range("workers", self.workers, 1, 64)
         if self.driver:
             if self.labels != "plan":
@@ -271,6 +277,12 @@ class SegmentDraws:
         if step % self.steps_per_segment == 0 or agent not in self.current:
             self.current[agent] = self.draw(self.rng)
         return self.current[agent]
+
+
+def without_rsu(observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A vehicle's observation as if no RSU message had arrived (``rsu_valid = 0``; the planner then removes the
+    road stream exactly, ``model.fusion``); the arrays are shared, not copied."""
+    return {**observation, "rsu_valid": np.zeros_like(observation["rsu_valid"])}
 
 
 class DriverMix:
@@ -408,6 +420,10 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
     if learner is not None:
         learner.reset(env)
     mixer = DriverMix(cfg.driver_mix, cfg.perturb.segment, spec.perturb_seed + 1) if learner is not None else None
+    # drawn for every vehicle whatever the probability, so changing it does not reshuffle other draws
+    draws = np.random.default_rng(spec.perturb_seed + 2).random(len(env.vehicle_agents))
+    blind = ({a for a, u in zip(env.vehicle_agents, draws) if u < cfg.driver_rsu_dropout}
+             if learner is not None else set())
     plans: dict[str, dict[int, np.ndarray]] = {a: {} for a in env.vehicle_agents}
     # second plans from every recorded state, by field prefix: they never drive (contrast: another policy;
     # cf: the labelling expert without one kind of road user)
@@ -431,7 +447,7 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         if mixer is not None:  # the learner plans only for the vehicles it drives this step
             learning = mixer.learner_agents(env.step_count, driven)
             if learning:
-                driven.update(learner.act(env, {a: obs[a] for a in learning}))
+                driven.update(learner.act(env, {a: without_rsu(obs[a]) if a in blind else obs[a] for a in learning}))
         obs, _, _, _, _ = env.step({**actions, **driven})
         record(obs)
     dtypes = {"bev": np.uint8, "rsu_bev": np.uint8, "rsu_pose": np.float32, "rsu_valid": np.uint8,
@@ -481,6 +497,7 @@ def rollout_episode(cfg: CollectConfig, index: int) -> EpisodeRecord:
         "labels": cfg.labels,
         "perturbed_fraction": perturber.active_steps / max(perturber.steps, 1),
         "learner_fraction": 1.0 - mixer.expert_steps / max(mixer.steps, 1) if mixer is not None else 0.0,
+        "learner_without_rsu": sorted(blind),
     }
     return EpisodeRecord(spec, frames, route_arrays, meta)
 

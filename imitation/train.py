@@ -217,6 +217,9 @@ class DaggerConfig:
     # the planner has learned to see what it must wait for. 4 with route_priority=1: D2P - single on `occlusion`
     # +7.02 / -3.43 at seeds 0 / 1, D2P's own planners crashing into each other (results, session 41); off by default
     start_weight: float | None = None
+    # probability per vehicle and episode that the driving planner reads no RSU message while the recorded samples
+    # keep it (collect's driver_rsu_dropout): the rounds also collect the mistakes of its ego-only mode. 0 = off
+    rsu_dropout: float = 0.0
     ensemble: EnsembleConfig = field(default_factory=lambda: EnsembleConfig(window=1))  # the driving planner's
     # temporal ensembling (d2p_rl.imitation.ensemble); window 1 = its plans as predicted
 
@@ -228,6 +231,7 @@ class DaggerConfig:
         check_range("dagger.epochs", self.epochs, 1)
         check_range("dagger.replay", self.replay, 0.0, 1.0)
         check_range("dagger.lr_scale", self.lr_scale, 0.0)
+        check_range("dagger.rsu_dropout", self.rsu_dropout, 0.0, 1.0)
         if self.start_weight is not None:
             check_range("dagger.start_weight", self.start_weight, 0.0)
 
@@ -932,6 +936,7 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
         ccfg = load_config(CollectConfig, "collect", cfg.data, [
             *cfg.data_overrides, f"episodes={cfg.dagger.episodes}", f"seed={cfg.dagger.seed + r}",
             f"driver={driver}", f"driver_mix={cfg.dagger.mix}", "labels=plan", "perturb.prob=0.0",
+            f"driver_rsu_dropout={cfg.dagger.rsu_dropout}",
             *(f"driver_ensemble.{k}={v}" for k, v in asdict(cfg.dagger.ensemble).items())])
         collect(ccfg, out=root, resume=(root / "manifest.json").is_file())
     if dist.is_initialized():

@@ -9,7 +9,7 @@ import torch
 from d2p_rl.checkpoint import load_checkpoint
 from d2p_rl.config import ConfigError, load_config, merge_config, to_dict
 from d2p_rl.envs import POLICIES, V2XParallelEnv
-from d2p_rl.imitation.collect import CollectConfig, DriverMix, collect, episode_spec
+from d2p_rl.imitation.collect import CollectConfig, DriverMix, collect, episode_spec, without_rsu
 from d2p_rl.imitation.dataset import ROUTE_BLOCK, ConcatExpertDataset, ExpertDataset, split_by_route
 from d2p_rl.imitation.policy import PlannerPolicy
 from d2p_rl.imitation.train import ImitateConfig, epoch_train_indices, imitate, timing_line
@@ -44,8 +44,8 @@ def test_driver_mix_is_seeded_and_segment_constant():
     assert all(float(DriverMix(0.0, 1.0, 0)(0, expert, learner)[v][0, 0]) == 1.0 for v in expert)
 
 
-def _replay_labels(cfg: CollectConfig, learner: PlannerPolicy) -> dict:
-    """The expert's plans along the episode that ``learner`` drives alone."""
+def _replay_labels(cfg: CollectConfig, learner: PlannerPolicy, blind: bool = False) -> dict:
+    """The expert's plans along the episode that ``learner`` drives alone (reading no RSU message if ``blind``)."""
     spec = episode_spec(cfg, 0)
     env = V2XParallelEnv(spec.env, spec.channel)
     expert = POLICIES["expert"]()
@@ -55,7 +55,8 @@ def _replay_labels(cfg: CollectConfig, learner: PlannerPolicy) -> dict:
     while env.agents:
         plans = expert.act(env, obs)
         labels.update({(a, env.step_count): w for a, w in plans.items()})
-        obs, *_ = env.step(learner.act(env, obs))
+        seen = {a: without_rsu(o) if blind and a in env.vehicles else o for a, o in obs.items()}
+        obs, *_ = env.step(learner.act(env, seen))
     return labels
 
 
@@ -77,6 +78,31 @@ def test_learner_drives_and_expert_plans_are_the_labels(driver, tmp_path, window
         assert any(not np.array_equal(raw[k], labels[k]) for k in labels if k in raw)
     meta = json.loads(next((tmp_path / "episodes").glob("*/episode.json")).read_text())
     assert meta["learner_fraction"] == 1.0
+    assert meta["learner_without_rsu"] == []
+
+
+def test_driver_without_rsu_reads_no_message_while_the_data_keep_it(driver, tmp_path):
+    """dagger.rsu_dropout: the learner drives as if no RSU message came; the recorded frames hold the message it
+    did not read, and the expert's plans from the states it reached are the labels."""
+    cfg = _dagger_cfg(driver, driver_mix=0.0, driver_rsu_dropout=1.0)
+    collect(cfg, out=tmp_path)
+    labels = _replay_labels(cfg, PlannerPolicy.from_checkpoint(driver), blind=True)
+    ds = ExpertDataset(tmp_path, min_future=1)
+    assert len(ds) == len(labels)
+    valid = []
+    for i in range(len(ds)):
+        item = ds[i]
+        np.testing.assert_array_equal(item["waypoints"].numpy(),
+                                      labels[(f"vehicle_{int(item['vehicle'])}", int(item["step"]))])
+        valid.append(float(item["rsu_valid"]))
+    assert max(valid) == 1.0  # a perfect link: the messages are in the data
+    meta = json.loads(next((tmp_path / "episodes").glob("*/episode.json")).read_text())
+    assert meta["learner_without_rsu"] == ["vehicle_0", "vehicle_1"]
+    # the blind driver went elsewhere than the one reading the RSU (the tiny planner's road stream moves its plan)
+    seeing = _replay_labels(cfg, PlannerPolicy.from_checkpoint(driver))
+    assert any(not np.array_equal(seeing[k], labels[k]) for k in labels if k in seeing)
+    with pytest.raises(ValueError, match="driver_rsu_dropout"):
+        _dagger_cfg(driver, driver_rsu_dropout=-0.1)
 
 
 def test_driver_needs_plan_labels_and_an_existing_checkpoint(driver, tmp_path):
@@ -114,7 +140,8 @@ def test_concat_dataset_keeps_routes_distinct_and_splits_per_part(tmp_path):
 def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     base = {"model": ["tiny"], "data": "smoke", "epochs": 1, "batch_size": 8, "val_fraction": 0.3, "log_every": 1,
             "eval_benchmark": "", "loss": {"router_anneal_steps": 10}, "checkpoint_every": 1000,
-            "dagger": {"rounds": 1, "episodes": 2, "epochs": 1, "ensemble": {"window": 3, "decay": 0.5}}}
+            "dagger": {"rounds": 1, "episodes": 2, "epochs": 1, "ensemble": {"window": 3, "decay": 0.5},
+                       "rsu_dropout": 0.5}}
     cfg = merge_config(ImitateConfig, base)
     summary = imitate(cfg, out=tmp_path)
     for f in ("round_0/best.pt", "round_0/summary.json", "dagger_1/manifest.json", "best.pt", "last.pt",
@@ -130,6 +157,10 @@ def test_dagger_round_trains_on_both_datasets_and_resumes(tmp_path):
     assert manifest["config"]["driver"] == str(tmp_path / "round_0" / "best.pt")
     # dagger.ensemble reached it
     assert manifest["config"]["driver_ensemble"] == {"window": 3, "decay": 0.5, "fusion": "mean"}
+    assert manifest["config"]["driver_rsu_dropout"] == 0.5  # dagger.rsu_dropout reached it (default 0: off)
+    assert merge_config(ImitateConfig, {}).dagger.rsu_dropout == 0.0
+    with pytest.raises(ValueError, match="dagger.rsu_dropout"):
+        merge_config(ImitateConfig, {"dagger": {"rsu_dropout": 1.5}})
     r0, final = load_checkpoint(tmp_path / "round_0" / "best.pt"), load_checkpoint(tmp_path / "last.pt")
     assert torch.equal(r0["kmeans_centres"], final["kmeans_centres"])  # the round kept the maneuver clusters
     n_union = len(ExpertDataset(tmp_path / "data")) + len(ExpertDataset(tmp_path / "dagger_1"))

@@ -99,6 +99,12 @@ def paired_difference(base: dict[tuple[str, ...], dict[str, str]], other: dict[t
     return out
 
 
+def scenario_rows(per_scenario: dict[str, dict]) -> list[tuple[str, dict]]:
+    """``(row name, value)`` of a per-scenario mapping with an ``"all"`` key: the overall row first (named
+    ``**all**``), then the scenarios in name order; the row order of the paired and outcome tables."""
+    return [("**all**", per_scenario["all"]), *sorted((k, v) for k, v in per_scenario.items() if k != "all")]
+
+
 def paired_table(items: list[str], metric: str = "ds") -> str:
     """Markdown: the paired difference of every policy after the first from the first, overall and per scenario."""
     (base_label, base_path), *others = [summary_path(i) for i in items]
@@ -112,9 +118,7 @@ def paired_table(items: list[str], metric: str = "ds") -> str:
             diff = paired_difference(base, load_routes(path, metric), metric)
         except ValueError as err:
             raise SystemExit(f"report --paired: {label} vs {base_label}: {err}") from None
-        for scen in ["all", *sorted(k for k in diff if k != "all")]:
-            r = diff[scen]
-            name = "**all**" if scen == "all" else scen
+        for name, r in scenario_rows(diff):
             lines.append(f"| {label} | {base_label} | {name} | {r['n']} | {r['base']:.2f} | {r['other']:.2f} | "
                          f"{r['mean']:+.2f} | {r['se']:.2f} | [{r['lo']:+.2f}, {r['hi']:+.2f}] |")
     return "\n".join(lines)
@@ -153,9 +157,7 @@ def outcome_table(items: list[str]) -> str:
             counts = outcome_counts(routes)
         except ValueError as err:
             raise SystemExit(f"report --outcomes: {label}: {err}") from None
-        for scen in ["all", *sorted(k for k in counts if k != "all")]:
-            c = counts[scen]
-            name = "**all**" if scen == "all" else scen
+        for name, c in scenario_rows(counts):
             lines.append(f"| {label} | {name} | {c['n']} | {' | '.join(str(c[o]) for o in OUTCOMES)} | {c['error']} | "
                          f"{c['connected']} |")
     return "\n".join(lines)

@@ -52,12 +52,14 @@ COMMANDS: dict[str, Command] = {
     "imitate": Command("train the planner by L1 imitation (collects its dataset first unless --data)",
                        "d2p_rl.imitation.train:ImitateConfig", "d2p_rl.imitation.train:imitate", "imitate",
                        flags={"--data": {"default": None, "help": "an existing dataset folder"},
-                              "--resume": {"default": None, "help": "a run folder to continue from its last.pt"}}),
+                              "--resume": {"default": None, "help": "a run folder to continue from its last.pt, "
+                                           "with its config.yaml and dataset (overrides on top)"}}),
     "finetune": Command("PPO fine-tuning of the AR decoder and MoE routers of a planner checkpoint (torchrl)",
                         "d2p_rl.finetune.config:FinetuneConfig", "d2p_rl.finetune.train:finetune", "finetune",
                         flags={"--algo": {"default": None, "help": "on-policy algorithm from the registry (ppo)"},
                                "--checkpoint": {"default": None, "help": "the planner checkpoint to start from"},
-                               "--resume": {"default": None, "help": "a run folder to continue from its last.pt"},
+                               "--resume": {"default": None, "help": "a run folder to continue from its "
+                                            "last.pt, with its config.yaml (overrides on top)"},
                                "--workers": {"default": None, "type": int,
                                              "help": "collector processes (MultiSyncCollector when > 1)"}}),
     "evaluate": Command("closed-loop benchmark of a policy: DS/RC/IS per scenario, summary.json, routes.csv",
@@ -119,11 +121,20 @@ def build_parser(commands: dict[str, Command]) -> argparse.ArgumentParser:
     return parser
 
 
+def config_source(config: str | None, resume: Any = None) -> str | None:
+    """The config a command loads: ``--config`` when given, else a resumed run's own ``RUN/config.yaml`` (so
+    ``--resume RUN`` continues the run that was started, the command line's overrides on top of it), else the
+    command's ``default``."""
+    if config is None and isinstance(resume, (str, Path)) and (Path(resume) / "config.yaml").is_file():
+        return str(Path(resume) / "config.yaml")
+    return config
+
+
 def run_command(name: str, config: str | None = None, overrides: Sequence[str] = (),
                 out: Path | None = None, **flags: Any):
     """Load ``name``'s config and call its runner; what the CLI and tests both use."""
     cmd = COMMANDS[name]
-    cfg = load_config(_resolve(cmd.schema), cmd.config_dir, config, overrides)
+    cfg = load_config(_resolve(cmd.schema), cmd.config_dir, config_source(config, flags.get("resume")), overrides)
     return _resolve(cmd.runner)(cfg, out=out, **flags)
 
 

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-from collections.abc import Sequence
+import json
+import warnings
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -148,3 +150,52 @@ def check_range(field: str, value: float, lo: float | None = None, hi: float | N
         lo_s = "-inf" if lo is None else lo
         hi_s = "inf" if hi is None else hi
         raise ValueError(f"{field}={value!r} is out of range; allowed: [{lo_s}, {hi_s}]")
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as ``{"dotted.key": value}`` (lists stay values)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_changes(recorded: Mapping[str, Any], cfg: Any, free: Collection[str] = ()) -> list[str]:
+    """Where ``cfg`` differs from a config recorded earlier (a run's ``config.yaml``, a dataset's manifest), as
+    ``"key: old -> new"`` per dotted key outside ``free``, sorted. A field missing from the record (added to the
+    schema after it was written) counts as its default, which keeps the old behaviour, so older runs and datasets
+    stay comparable; values are compared as JSON stores them (tuples as lists)."""
+    def flat(c: Any) -> dict[str, Any]:
+        return flatten(json.loads(json.dumps(to_dict(c))))
+
+    old = {**flat(type(cfg)()), **flatten(json.loads(json.dumps(dict(recorded))))}
+    new = flat(cfg)
+    keys = sorted(k for k in set(old) | set(new) if k not in free and old.get(k) != new.get(k))
+    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys]
+
+
+def run_config(run: Path) -> dict[str, Any]:
+    """The config a run was started with (``RUN/config.yaml``), as a plain dict; ConfigError when it is missing."""
+    path = Path(run) / "config.yaml"
+    if not path.is_file():
+        raise ConfigError(f"--resume {run}: no config.yaml there (not a run folder, or its config was deleted)")
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=True) or {}  # type: ignore[return-value]
+
+
+def warn_resume_changes(run: Path, recorded: Mapping[str, Any], cfg: Any, free: Collection[str]) -> list[str]:
+    """Warn, naming each key, when a resumed run continues with another config than the one it was started with
+    (``recorded``, :func:`run_config`) outside ``free`` (budgets and resources, e.g. ``max_steps``, ``threads``):
+    the result then equals an uninterrupted run of neither config. Continuing a run (or a copy of its finished
+    rounds) with a changed loss is a way to branch it, so it is allowed, but never silent; ``d2p-rl CMD --resume
+    RUN`` starts from ``RUN/config.yaml`` when no ``--config`` is given, so only the command line's overrides can
+    differ. Returns the changes."""
+    changes = config_changes(recorded, cfg, free)
+    if changes:
+        warnings.warn(f"--resume {run}: continuing with a config that differs from the run's "
+                      f"({Path(run) / 'config.yaml'}): " + "; ".join(changes) + ". The result is not that of an "
+                      f"uninterrupted run of either config (a resume may change {', '.join(sorted(free))} without "
+                      "that)", UserWarning, stacklevel=3)
+    return changes

@@ -44,7 +44,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
-from d2p_rl.config import load_config, merge_config, to_dict, to_yaml
+from d2p_rl.config import load_config, merge_config, run_config, to_dict, to_yaml, warn_resume_changes
 from d2p_rl.envs.scoring import STATUS
 from d2p_rl.finetune.algorithms import AlgoContext, OnPolicyAlgorithm, build_algorithm
 from d2p_rl.finetune.config import FinetuneConfig
@@ -257,12 +257,19 @@ def _rng_state() -> dict:
 # the run
 
 
+# what a resumed run may change without a warning (RUN/config.yaml holds the rest): its budget, its resources, how
+# often it saves, and eval_at_start (the run's starting policy was evaluated when it started)
+RESUME_MAY_CHANGE = ("total_frames", "max_minutes", "workers", "threads", "worker_threads", "eval_workers",
+                     "checkpoint_every", "eval_at_start")
+
+
 def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = None, checkpoint: str | None = None,
              resume: str | None = None, workers: int | None = None) -> dict:
     """Fine-tune a planner checkpoint in closed loop; see the module docstring. Returns the run summary.
 
     ``algo``, ``checkpoint`` and ``workers`` override the config fields of the same name; ``resume`` is a
-    run folder to continue from its ``last.pt`` (the config passed should be the run's).
+    run folder to continue from its ``last.pt``, with the run's config (``RUN/config.yaml``) but for
+    :data:`RESUME_MAY_CHANGE` (other changes are warned about).
     """
     cfg = apply_flags(cfg, algo=algo, checkpoint=checkpoint, workers=workers)
     last = None
@@ -270,6 +277,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         out = Path(resume)
         if not (out / "last.pt").is_file():
             raise CheckpointError(f"--resume {out}: no last.pt there")
+        warn_resume_changes(out, run_config(out), cfg, RESUME_MAY_CHANGE)
         last = load_checkpoint(out / "last.pt")
     elif not cfg.checkpoint:
         raise ValueError("finetune needs a starting planner: --checkpoint PATH (or checkpoint=PATH)")

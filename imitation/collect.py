@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
-from d2p_rl.config import ConfigError, check_choice, check_range, to_dict, to_yaml
+from d2p_rl.config import ConfigError, check_choice, check_range, config_changes, to_dict, to_yaml
 from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
@@ -619,16 +619,6 @@ def _write_metrics(path: Path, episodes: list[dict]) -> None:
     os.replace(tmp, path)
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
     """Resuming must not mix episodes of two configurations: everything but ``episodes`` must match, and the
     follower that drove the plans must be this code's."""
@@ -636,19 +626,10 @@ def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:
         raise ConfigError(f"--resume: {root} was collected with follower version {follower_version(manifest)}, "
                           f"this code drives with version {FOLLOWER_VERSION}; the episodes would not match: "
                           "collect into a new --out")
-    # a field added to CollectConfig after the dataset was written counts as its default (new fields default
-    # to the old behaviour, e.g. driver_ensemble off), so an older dataset stays resumable
-    def flat(c: CollectConfig) -> dict:  # as the manifest stores it (JSON types: tuples become lists)
-        return _flatten(json.loads(json.dumps(to_dict(c))))
-
-    old = {**flat(CollectConfig()), **_flatten(manifest["config"])}
-    new = flat(cfg)
-    free = {"episodes", "workers"}  # neither shapes an episode
-    diff = sorted(k for k in set(old) | set(new) if k not in free and old.get(k) != new.get(k))
-    if diff:
-        details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff)
-        raise ConfigError(f"--resume: the config differs from the one {root} was collected with ({details}); "
-                          "only 'episodes' and 'workers' may change")
+    changes = config_changes(manifest["config"], cfg, free={"episodes", "workers"})  # neither shapes an episode
+    if changes:
+        raise ConfigError(f"--resume: the config differs from the one {root} was collected with "
+                          f"({'; '.join(changes)}); only 'episodes' and 'workers' may change")
 
 
 def _collect_episode(cfg: CollectConfig, root: Path, index: int) -> dict:

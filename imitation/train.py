@@ -39,7 +39,16 @@ from tqdm import tqdm
 
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
-from d2p_rl.config import ConfigError, check_choice, check_range, load_config, to_dict, to_yaml
+from d2p_rl.config import (
+    ConfigError,
+    check_choice,
+    check_range,
+    load_config,
+    run_config,
+    to_dict,
+    to_yaml,
+    warn_resume_changes,
+)
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.imitation.augment import (
     COUNTERFACTUAL_STREAM,
@@ -244,6 +253,9 @@ class ImitateConfig:
     model_overrides: list[str] = field(default_factory=list)  # key=value on the PlannerConfig
     data: str = "default"  # configs/collect config used to collect the dataset when --data is not given
     data_overrides: list[str] = field(default_factory=list)
+    # an existing dataset folder to train on (--data DIR sets it); "" = collect `data` into RUN/data. Recorded in
+    # RUN/config.yaml, so `--resume RUN` trains on the same dataset without being told it again
+    data_dir: str = ""
     # more dataset folders trained together with the main one (--data or the collected one), e.g. a finished
     # run's DAgger rounds (RUN/dagger_1, ...) when fine-tuning its planner on the data it was trained on
     extra_data: list[str] = field(default_factory=list)
@@ -773,9 +785,10 @@ def _default_out() -> Path:
     return Path("runs/imitate") / datetime.now().strftime("%Y%m%d-%H%M%S")
 
 
-def _ensure_data(cfg: ImitateConfig, out: Path, data: Path | None, main: bool) -> Path:
-    if data is not None:
-        return Path(data)
+def _ensure_data(cfg: ImitateConfig, out: Path, main: bool) -> Path:
+    """The main dataset: ``cfg.data_dir``, or ``RUN/data`` collected (or its collection continued) here."""
+    if cfg.data_dir:
+        return Path(cfg.data_dir)
     root = out / "data"
     if main:
         from d2p_rl.imitation.collect import CollectConfig, collect
@@ -785,6 +798,27 @@ def _ensure_data(cfg: ImitateConfig, out: Path, data: Path | None, main: bool) -
     if dist.is_initialized():
         dist.barrier()
     return root
+
+
+# what a resumed run may change and still reach the state of an uninterrupted one: where it stops, and resources,
+# logging and the closing evaluation, none of which changes the weights a step computes (the rest is warned about)
+RESUME_MAY_CHANGE = ("max_steps", "device", "threads", "num_workers", "in_memory", "log_every", "checkpoint_every",
+                     "eval_config", "eval_benchmark", "eval_workers")
+
+
+def resumed_config(cfg: ImitateConfig, run: Path) -> ImitateConfig:
+    """``cfg`` for continuing ``run``: the run's dataset folder filled in when ``cfg`` names none (a resume trains
+    on the data the run started on), and a warning naming every other key that differs from ``RUN/config.yaml``
+    (:func:`warn_resume_changes`). A run recorded before ``data_dir`` existed that trained on ``--data`` (so no
+    ``RUN/data``) must be told its dataset again: resuming it would otherwise collect the default one."""
+    recorded = run_config(run)
+    if "data_dir" not in recorded and not cfg.data_dir and not (run / "data" / MANIFEST).is_file():
+        raise ConfigError(f"--resume {run}: the run does not record its dataset (started before data_dir existed) "
+                          "and collected none into RUN/data; pass the dataset it was trained on with --data DIR")
+    if recorded.get("data_dir") and not cfg.data_dir:
+        cfg = replace(cfg, data_dir=recorded["data_dir"])
+    warn_resume_changes(run, {"data_dir": cfg.data_dir, **recorded}, cfg, RESUME_MAY_CHANGE)
+    return cfg
 
 
 def _rng_state() -> dict:
@@ -833,11 +867,14 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     far, the last round in ``RUN`` itself (so ``RUN/best.pt`` is the final planner). ``--resume`` skips
     finished rounds (those with a ``summary.json``) and continues the interrupted one.
     """
+    if data is not None:
+        cfg = replace(cfg, data_dir=str(data))
     if resume is not None:
         out = Path(resume)
-        if not (out / "last.pt").is_file() and not (out / "round_0").is_dir():
-            raise CheckpointError(f"--resume {out}: no last.pt there")
+        cfg = resumed_config(cfg, out)
     out = Path(out) if out is not None else _default_out()
+    if cfg.data_dir and not (Path(cfg.data_dir) / MANIFEST).is_file():
+        raise ConfigError(f"data_dir={cfg.data_dir!r} (--data) is not a dataset folder (no {MANIFEST} there)")
     for i, extra in enumerate(cfg.extra_data):
         if not (Path(extra) / MANIFEST).is_file():
             raise ConfigError(f"extra_data[{i}]={extra!r} is not a dataset folder (no {MANIFEST} there)")
@@ -845,20 +882,19 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     if init is not None and not init.is_file():
         raise ConfigError(f"init={cfg.init!r}: no such checkpoint file (a planner's best.pt or last.pt)")
     main = init_distributed(_device(cfg.device)).main  # joined before collecting: the ranks wait for rank 0
+    if main:  # first of all, so that a run killed in its collection resumes with its own config
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.yaml").write_text(to_yaml(cfg))
     t_run = time.perf_counter()
     timing: dict[str, Any] = {}
-    with _phase(timing if data is None else {}, "collect_s"):  # recorded only when the data is collected here
-        roots = [_ensure_data(cfg, out, Path(data) if data is not None else None, main),
-                 *(Path(x) for x in cfg.extra_data)]
+    with _phase(timing if not cfg.data_dir else {}, "collect_s"):  # recorded only when the data is collected here
+        roots = [_ensure_data(cfg, out, main), *(Path(x) for x in cfg.extra_data)]
     rounds = cfg.dagger.rounds
     timing.update({"fit_s": [None] * (rounds + 1), "dagger_collect_s": [None] * rounds})
     if rounds == 0:
         with _phase(timing["fit_s"], 0):
-            summary = _fit(cfg, out, roots, resume is not None, init=init)
+            summary = _fit(cfg, out, roots, resume is not None and (out / "last.pt").is_file(), init=init)
         return _finish(summary, timing, t_run, out, main)
-    if main:
-        out.mkdir(parents=True, exist_ok=True)  # --data given: nothing has created RUN yet
-        (out / "config.yaml").write_text(to_yaml(cfg))
     summary: dict = {}
     for r in range(rounds + 1):
         rdir = out if r == rounds else out / f"round_{r}"

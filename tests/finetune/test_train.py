@@ -90,7 +90,7 @@ def test_only_decoder_routers_and_log_std_trained(run, tiny_checkpoint):
     assert n_opt == len(trainable) + 1 + n_critic  # decoder + routers, log-std, critic: nothing frozen
 
 
-def test_resume_continues_from_last_checkpoint(run, tmp_path, tiny_checkpoint, tiny_bench):
+def test_resume_continues_from_last_checkpoint(run, tmp_path, tiny_checkpoint, tiny_bench, recwarn):
     import shutil
 
     out, _ = run
@@ -102,6 +102,9 @@ def test_resume_continues_from_last_checkpoint(run, tmp_path, tiny_checkpoint, t
     steps = [r["step"] for r in _rows(resumed)]
     assert steps == ["0", "1", "2", "3"]
     assert load_checkpoint(resumed / "last.pt")["iteration"] == 3
+    # the budget and eval_at_start may change on resume without a warning (RESUME_MAY_CHANGE); a learning rate
+    # would be named (d2p_rl.config.warn_resume_changes)
+    assert not [w for w in recwarn if "--resume" in str(w.message)]
 
 
 def test_training_seeds_are_drawn_from_a_range_disjoint_from_the_benchmark(tiny_bench):

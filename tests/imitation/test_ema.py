@@ -92,7 +92,7 @@ def test_a_run_scores_stores_and_resumes_the_average(data, tmp_path):
     for k in last["ema"]:
         torch.testing.assert_close(resumed["ema"][k], last["ema"][k], rtol=1e-5, atol=1e-6)
     # a run started without the average cannot be resumed with one
-    with pytest.raises(CheckpointError, match="ema=0.9.*no weight average"):
+    with pytest.raises(CheckpointError, match="ema=0.9.*no weight average"), pytest.warns(UserWarning, match="ema"):
         imitate(_cfg(max_steps=6, ema=0.9), out=tmp_path / "plain", data=data, resume=tmp_path / "plain")
 
 

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import socket
 from dataclasses import replace
 
@@ -135,6 +136,47 @@ def test_resume_equals_uninterrupted(data, tmp_path, extra):
         imitate(_cfg(max_steps=6), out=tmp_path / "c", data=data)
         c = load_checkpoint(tmp_path / "c" / "last.pt")
         assert any(not torch.allclose(b["model"][k], c["model"][k]) for k in b["model"])
+
+
+def test_cli_resume_continues_the_run_it_names(data, tmp_path, capsys):
+    """``d2p-rl imitate --resume RUN`` alone continues RUN as it was started: its config.yaml (with the overrides
+    given then) and its --data, not the default recipe and a fresh collection; it reaches the uninterrupted run."""
+    from d2p_rl.cli import main
+
+    tiny = ["eval_benchmark=", "checkpoint_every=1000", "log_every=1", "batch_size=8"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["imitate", "--config", "smoke", "--data", str(data), "--out", str(a), "max_steps=3", *tiny]) == 0
+    assert main(["imitate", "--resume", str(a), "max_steps=6"]) == 0
+    assert main(["imitate", "--config", "smoke", "--data", str(data), "--out", str(b), "max_steps=6", *tiny]) == 0
+    assert not (a / "data").exists()  # trained on the recorded dataset, collected none
+    la, lb = load_checkpoint(a / "last.pt"), load_checkpoint(b / "last.pt")
+    assert la["step"] == lb["step"] == 6 and la["config"]["data_dir"] == str(data)
+    for k in lb["model"]:
+        torch.testing.assert_close(la["model"][k], lb["model"][k], rtol=1e-5, atol=1e-6)
+    # a resume that changes what a step learns continues (a way to branch a run), but says so, naming the key
+    with pytest.warns(UserWarning, match=r"differs from the run's.*optim\.lr: 0\.001 -> 0\.0005.*max_steps"):
+        assert main(["imitate", "--resume", str(a), "max_steps=8", "optim.lr=0.0005"]) == 0
+    other = tmp_path / "other_data"
+    shutil.copytree(data, other)
+    with pytest.warns(UserWarning, match=f"data_dir: '{data}' -> '{other}'"):  # so does another dataset
+        imitate(load_config(ImitateConfig, "imitate", str(a / "config.yaml"), ["max_steps=9"]), resume=a, data=other)
+    with pytest.raises(ConfigError, match="no config.yaml"):  # a folder that is no run
+        imitate(_cfg(), resume=tmp_path / "none")
+    capsys.readouterr()
+
+
+def test_resume_of_a_run_that_does_not_record_its_dataset(data, tmp_path):
+    """A run written before ``data_dir`` existed (its config.yaml lacks the key) and trained on --data resumes only
+    when told the dataset again, instead of collecting the default one into RUN/data."""
+    imitate(_cfg(max_steps=2), out=tmp_path, data=data)
+    cfg_file = tmp_path / "config.yaml"
+    cfg_file.write_text("\n".join(line for line in cfg_file.read_text().splitlines()
+                                  if not line.startswith("data_dir:")) + "\n")
+    with pytest.raises(ConfigError, match="does not record its dataset.*--data"):
+        imitate(_cfg(max_steps=4), resume=tmp_path)
+    assert not (tmp_path / "data").exists()
+    imitate(_cfg(max_steps=4), resume=tmp_path, data=data)
+    assert load_checkpoint(tmp_path / "last.pt")["step"] == 4
 
 
 def _assert_dropout_zeroes(batch: dict, key: str, drop: torch.Tensor, **masks: torch.Tensor) -> None:

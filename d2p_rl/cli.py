@@ -178,8 +178,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CheckpointError as err:  # a missing, unreadable or mismatched checkpoint: its message, not a traceback
         print(f"d2p-rl {name}: checkpoint error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"d2p-rl {name}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:  # an Interrupted run says what it saved and how to continue
+        print(f"d2p-rl {name}: interrupted" + (f": {err}" if str(err) else ""), file=sys.stderr)
         return 130
     return 0
 

@@ -89,6 +89,7 @@ from d2p_rl.imitation.policy import DEFAULT_OBSERVATION, format_observation, obs
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig, load_planner_config
 from d2p_rl.model.fusion import rsu_link
+from d2p_rl.signals import Interrupted, StopRequest, ignore_stop_signals
 
 
 @dataclass
@@ -429,7 +430,8 @@ def batch_loader(dataset: ExpertDataset | ConcatExpertDataset, index_batches: li
         return (dataset.batch(b) for b in index_batches)
     # each "sample" of this loader is one batch of indices, gathered by the same dataset.batch in a worker
     return DataLoader(index_batches, batch_size=None, collate_fn=dataset.batch, num_workers=num_workers,
-                      prefetch_factor=2, generator=torch.Generator().manual_seed(0))  # no draw from the global RNG
+                      prefetch_factor=2, generator=torch.Generator().manual_seed(0),  # no draw from the global RNG
+                      worker_init_fn=ignore_stop_signals)  # Ctrl-C stops the loop, not the workers under it
 
 
 def _local_draw(n: int, p: float, seed: int, step: int, stream: int, rank_slice: slice,
@@ -437,6 +439,15 @@ def _local_draw(n: int, p: float, seed: int, step: int, stream: int, rank_slice:
     """This rank's part of the (n,) per-sample augmentation draw of global step ``step`` (``augment_mask``: which
     samples it hits; ``augment_pick``: which candidate each hit sample takes), None when off."""
     return torch.from_numpy(draw(n, p, seed, step, stream)[rank_slice]) if p > 0 else None
+
+
+def _any_rank(flag: bool, device: torch.device) -> bool:
+    """``flag`` on any DDP rank (a stop must happen at the same step everywhere); this process's alone without DDP."""
+    if not (dist.is_initialized() and dist.get_world_size() > 1):
+        return flag
+    t = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())
 
 
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -1124,6 +1135,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
 
     bar = tqdm(total=total_steps, initial=start_step, desc="imitate", unit="step", disable=not ddp.main)
     last_val: dict[str, Any] = {}
+    stop = StopRequest().install()  # SIGINT / SIGTERM: finish the step, write last.pt, stop (d2p_rl/signals.py)
     try:
         while epoch < total_epochs and step < total_steps:
             if stage_of(epoch) != stage:
@@ -1164,8 +1176,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                                     "charts/samples_per_s": sps, "charts/epoch": epoch, "charts/stage": stage})
                     metrics.update(router_stats(pout.expert_indices, pout.router_logits))
                     log.log(step, metrics)
-                if step % cfg.checkpoint_every == 0:
+                stopping = _any_rank(stop.pending, device)
+                if stopping or step % cfg.checkpoint_every == 0:
                     save("last.pt")
+                if stopping:
+                    raise Interrupted(f"stopped by {stop.name or 'another rank'} after step {step}; "
+                                      f"{out / 'last.pt'} holds it: continue the run with --resume")
             if step - epoch * batches_per_epoch >= batches_per_epoch:
                 epoch += 1  # the epoch is complete
             if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
@@ -1177,6 +1193,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                     save("best.pt")
                 save("last.pt")
     finally:
+        stop.restore()
         bar.close()
         log.close()
 

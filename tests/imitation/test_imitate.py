@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+import signal
 import socket
 from dataclasses import replace
 
@@ -136,6 +137,33 @@ def test_resume_equals_uninterrupted(data, tmp_path, extra):
         imitate(_cfg(max_steps=6), out=tmp_path / "c", data=data)
         c = load_checkpoint(tmp_path / "c" / "last.pt")
         assert any(not torch.allclose(b["model"][k], c["model"][k]) for k in b["model"])
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_the_run_after_its_step_with_last_pt_written(data, tmp_path, monkeypatch, signum):
+    """Ctrl-C or a kill between two checkpoints loses nothing: the step under way finishes, last.pt holds it, the
+    run stops as interrupted, and --resume reaches the uninterrupted run."""
+    import d2p_rl.imitation.train as train
+
+    schedule = train.lambda_router
+
+    def signal_at_step_3(step, *args):
+        if step == 3:
+            signal.raise_signal(signum)
+        return schedule(step, *args)
+
+    monkeypatch.setattr(train, "lambda_router", signal_at_step_3)
+    before = signal.getsignal(signum)
+    with pytest.raises(KeyboardInterrupt, match=r"after step 4; .*last\.pt holds it: continue the run with --resume"):
+        imitate(_cfg(max_steps=6, num_workers=1), out=tmp_path / "a", data=data)  # checkpoint_every=1000
+    assert load_checkpoint(tmp_path / "a" / "last.pt")["step"] == 4
+    assert signal.getsignal(signum) == before  # the run gave the signal its handler back
+    monkeypatch.setattr(train, "lambda_router", schedule)
+    imitate(_cfg(max_steps=6, num_workers=1), out=tmp_path / "a", data=data, resume=tmp_path / "a")
+    imitate(_cfg(max_steps=6), out=tmp_path / "b", data=data)
+    a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
+    for k in b["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
 
 
 def test_cli_resume_continues_the_run_it_names(data, tmp_path, capsys):

@@ -1136,6 +1136,11 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
     bar = tqdm(total=total_steps, initial=start_step, desc="imitate", unit="step", disable=not ddp.main)
     last_val: dict[str, Any] = {}
     stop = StopRequest().install()  # SIGINT / SIGTERM: finish the step, write last.pt, stop (d2p_rl/signals.py)
+
+    def halt() -> None:
+        raise Interrupted(f"stopped by {stop.name or 'another rank'} after step {step}; {out / 'last.pt'} holds it: "
+                          "continue the run with --resume")
+
     try:
         while epoch < total_epochs and step < total_steps:
             if stage_of(epoch) != stage:
@@ -1180,8 +1185,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 if stopping or step % cfg.checkpoint_every == 0:
                     save("last.pt")
                 if stopping:
-                    raise Interrupted(f"stopped by {stop.name or 'another rank'} after step {step}; "
-                                      f"{out / 'last.pt'} holds it: continue the run with --resume")
+                    halt()
             if step - epoch * batches_per_epoch >= batches_per_epoch:
                 epoch += 1  # the epoch is complete
             if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
@@ -1192,6 +1196,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                     best_ade = last_val["val/ade"]
                     save("best.pt")
                 save("last.pt")
+        if _any_rank(stop.pending, device):  # a signal during the last validation: last.pt is written, stop here
+            halt()
     finally:
         stop.restore()
         bar.close()

@@ -166,6 +166,24 @@ def test_a_signal_stops_the_run_after_its_step_with_last_pt_written(data, tmp_pa
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
 
 
+def test_a_signal_in_the_last_validation_stops_before_the_closing_work(data, tmp_path, monkeypatch):
+    """Ctrl-C while the last epoch validates: the run does not go on to its closing report and evaluation."""
+    import d2p_rl.imitation.train as train
+
+    validate_and_keep_best = train._validate_and_keep_best
+
+    def validate_then_signal(*args, **kwargs):
+        result = validate_and_keep_best(*args, **kwargs)
+        signal.raise_signal(signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(train, "_validate_and_keep_best", validate_then_signal)
+    with pytest.raises(KeyboardInterrupt, match="after step 3"):
+        imitate(_cfg(max_steps=3), out=tmp_path, data=data)
+    assert load_checkpoint(tmp_path / "last.pt")["step"] == 3
+    assert not (tmp_path / "summary.json").exists() and not (tmp_path / "expert_activation.json").exists()
+
+
 def test_cli_resume_continues_the_run_it_names(data, tmp_path, capsys):
     """``d2p-rl imitate --resume RUN`` alone continues RUN as it was started: its config.yaml (with the overrides
     given then) and its --data, not the default recipe and a fresh collection; it reaches the uninterrupted run."""

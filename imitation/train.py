@@ -828,6 +828,7 @@ def resumed_config(cfg: ImitateConfig, run: Path) -> ImitateConfig:
                           "and collected none into RUN/data; pass the dataset it was trained on with --data DIR")
     if recorded.get("data_dir") and not cfg.data_dir:
         cfg = replace(cfg, data_dir=recorded["data_dir"])
+    # a run recorded without data_dir was given its dataset again just above: not a change to warn about
     warn_resume_changes(run, {"data_dir": cfg.data_dir, **recorded}, cfg, RESUME_MAY_CHANGE)
     return cfg
 

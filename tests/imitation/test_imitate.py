@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -184,7 +185,7 @@ def test_a_signal_in_the_last_validation_stops_before_the_closing_work(data, tmp
     assert not (tmp_path / "summary.json").exists() and not (tmp_path / "expert_activation.json").exists()
 
 
-def test_cli_resume_continues_the_run_it_names(data, tmp_path, capsys):
+def test_cli_resume_continues_the_run_it_names(data, tmp_path):
     """``d2p-rl imitate --resume RUN`` alone continues RUN as it was started: its config.yaml (with the overrides
     given then) and its --data, not the default recipe and a fresh collection; it reaches the uninterrupted run."""
     from d2p_rl.cli import main
@@ -204,11 +205,10 @@ def test_cli_resume_continues_the_run_it_names(data, tmp_path, capsys):
         assert main(["imitate", "--resume", str(a), "max_steps=8", "optim.lr=0.0005"]) == 0
     other = tmp_path / "other_data"
     shutil.copytree(data, other)
-    with pytest.warns(UserWarning, match=f"data_dir: '{data}' -> '{other}'"):  # so does another dataset
+    with pytest.warns(UserWarning, match=re.escape(f"data_dir: '{data}' -> '{other}'")):  # so does another dataset
         imitate(load_config(ImitateConfig, "imitate", str(a / "config.yaml"), ["max_steps=9"]), resume=a, data=other)
     with pytest.raises(ConfigError, match="no config.yaml"):  # a folder that is no run
         imitate(_cfg(), resume=tmp_path / "none")
-    capsys.readouterr()
 
 
 def test_resume_of_a_run_that_does_not_record_its_dataset(data, tmp_path):

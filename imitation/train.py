@@ -919,8 +919,7 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
         rcfg = cfg if r == 0 else _round_config(cfg)
         with _phase(timing["fit_s"], r):
             summary = _fit(rcfg, rdir, roots, resume is not None and (rdir / "last.pt").is_file(), init=init,
-                           final=r == rounds, run_cfg=cfg if r == rounds else None,
-                           replay=cfg.dagger.replay if r > 0 else 1.0)
+                           final=r == rounds, replay=cfg.dagger.replay if r > 0 else 1.0)
         init = rdir / "best.pt"
     summary["dagger"] = {"rounds": rounds, "datasets": [str(p) for p in roots]}
     return _finish(summary, timing, t_run, out, main)
@@ -993,11 +992,12 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
 
 
 def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: Path | None = None,
-         final: bool = True, run_cfg: ImitateConfig | None = None, replay: float = 1.0) -> dict:
+         final: bool = True, replay: float = 1.0) -> dict:
     """One training run into ``out`` on the datasets ``roots`` (trained as one); ``init`` warm-starts the
-    weights and K-means centres from a checkpoint; ``final`` adds the specialisation report and the
-    closed-loop evaluation; ``replay`` < 1 trains each epoch on all of the last root's samples and that share
-    of the others' (:func:`epoch_train_indices`)."""
+    weights and K-means centres from a checkpoint; ``final`` (``out`` is the run folder, whose config.yaml
+    :func:`imitate` wrote) adds the specialisation report and the closed-loop evaluation, otherwise ``out`` is a
+    DAgger round's folder and gets the round's config.yaml; ``replay`` < 1 trains each epoch on all of the last
+    root's samples and that share of the others' (:func:`epoch_train_indices`)."""
     device = _device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -1006,7 +1006,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         raise ValueError(f"batch_size={cfg.batch_size} must be divisible by the {ddp.world} DDP processes")
     if ddp.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.yaml").write_text(to_yaml(run_cfg or cfg))
+        if not final:
+            (out / "config.yaml").write_text(to_yaml(cfg))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
 

@@ -16,13 +16,17 @@ steps' activations out to fresh mappings (the pad alone: 328 samples/s before th
 ``D2P_RL_MALLOC=system`` leaves the allocator as it is (to measure the difference); the user's own
 ``MALLOC_TOP_PAD_`` / ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES`` are
 respected. Elsewhere than glibc (macOS, musl, Windows) nothing is done.
+
+:func:`worker_init` also sets up the worker processes the CLI spawns (threads, and SIGINT left to the parent).
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import multiprocessing as mp
 import os
+import signal
 
 from d2p_rl.config import ConfigError
 
@@ -80,9 +84,18 @@ def tune_allocator() -> bool:
 def worker_init(threads: int = 1) -> None:
     """Set up a process the CLI spawns (evaluation and collection pool workers, fine-tuning env workers): the
     allocator as in the parent (a spawned process starts with glibc's defaults) and ``threads`` intra-op threads
-    (one by default, since the workers already use the cores; 0 leaves torch's own choice)."""
+    (one by default, since the workers already use the cores; 0 leaves torch's own choice).
+
+    In a process ``multiprocessing`` started, SIGINT is ignored: Ctrl-C reaches the terminal's whole process
+    group, and the parent decides what a stop means (``imitate`` and ``finetune`` finish their step and write
+    ``last.pt``, ``collect`` keeps the episodes in progress). A worker that died of it would leave a pool's task
+    unanswered (``multiprocessing.Pool`` then waits for ever) or a collector's batch unfinished. SIGTERM keeps its
+    default: the pools stop their workers with it. Called in the parent (``finetune`` with one worker builds its
+    env there), it leaves the signals alone."""
     import torch
 
     tune_allocator()
     if threads:
         torch.set_num_threads(threads)
+    if mp.parent_process() is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -57,6 +57,7 @@ from d2p_rl.imitation.train import MetricsLog
 from d2p_rl.model import build_planner
 from d2p_rl.model.config import PlannerConfig
 from d2p_rl.model.planner import Planner
+from d2p_rl.signals import Interrupted, StopRequest
 
 REQUIRED_METRICS = (
     "rollout/return", "rollout/ds", "rollout/rc", "rollout/is", "losses/policy", "losses/value", "losses/entropy",
@@ -352,17 +353,30 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         return {"eval/ds": res["ds"], "eval/rc": res["rc"], "eval/is": res["is"], "eval/n_routes": res["n_routes"],
                 "eval/n_failed": res["n_failed"], "eval/best_ds": best_ds}
 
-    if cfg.eval_benchmark and cfg.eval_at_start and last is None:
-        start = evaluate(0)
-        baseline_ds = start["eval/ds"]
-        log.log(0, {**start, "charts/frames": 0, "charts/iteration": 0})
+    # SIGINT / SIGTERM: the iteration under way (collection, update, evaluation) finishes, last.pt is written and
+    # the run stops as interrupted; --resume continues it (d2p_rl/signals.py). The collector's and the
+    # evaluation's worker processes leave Ctrl-C to this one (d2p_rl.runtime.worker_init).
+    stop = StopRequest().install()
 
-    factories = env_factories(cfg, planner, model_config, round_=iteration)
-    collector = build_collector(cfg, factories, policy)
-    budget_s = cfg.max_minutes * 60.0
-    bar = tqdm(total=cfg.total_frames or None, initial=frames, desc=f"finetune {cfg.algo}", unit="frame")
-    t_collect = time.perf_counter()
+    def halt_if_asked() -> None:
+        if stop.pending:
+            save_checkpoint(out / "last.pt", payload())
+            raise Interrupted(f"stopped by {stop.name} after iteration {iteration}; {out / 'last.pt'} holds it: "
+                              "continue the run with --resume")
+
+    collector: Collector | MultiSyncCollector | None = None
+    bar = None
     try:
+        if cfg.eval_benchmark and cfg.eval_at_start and last is None:
+            start = evaluate(0)
+            baseline_ds = start["eval/ds"]
+            log.log(0, {**start, "charts/frames": 0, "charts/iteration": 0})
+        halt_if_asked()
+        factories = env_factories(cfg, planner, model_config, round_=iteration)
+        collector = build_collector(cfg, factories, policy)
+        budget_s = cfg.max_minutes * 60.0
+        bar = tqdm(total=cfg.total_frames or None, initial=frames, desc=f"finetune {cfg.algo}", unit="frame")
+        t_collect = time.perf_counter()
         for batch in collector:
             collect_s = time.perf_counter() - t_collect
             iteration += 1
@@ -389,10 +403,14 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
                             sps=f"{metrics['charts/SPS']:.1f}")
             if done:
                 break
+            halt_if_asked()
             t_collect = time.perf_counter()
     finally:
-        bar.close()
-        collector.shutdown()
+        stop.restore()
+        if bar is not None:
+            bar.close()
+        if collector is not None:
+            collector.shutdown()
         log.close()
     save_checkpoint(out / "last.pt", payload())
     if not cfg.eval_benchmark or not (out / "best.pt").is_file():

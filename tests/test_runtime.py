@@ -4,6 +4,7 @@ a bad value is refused naming the variable. Each case runs in a fresh interprete
 import ctypes.util
 import os
 import platform
+import signal
 import subprocess
 import sys
 
@@ -104,3 +105,21 @@ def test_bad_allocator_mode_is_refused_naming_the_variable(monkeypatch, capsys):
     assert main(["bench", "planner", "--config", "smoke"]) == 2
     err = capsys.readouterr().err
     assert "D2P_RL_MALLOC='jemalloc'" in err and "'tuned', 'system'" in err
+
+
+def _worker_sees_sigint_ignored(_: int) -> bool:
+    return signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+
+
+def test_spawned_workers_leave_ctrl_c_to_their_parent():
+    """Pool workers set up by worker_init ignore SIGINT (the parent decides what a stop means; a worker that died
+    of it would leave its pool waiting); the parent's own handler is untouched by the same call."""
+    import multiprocessing as mp
+
+    from d2p_rl.runtime import worker_init
+
+    before = signal.getsignal(signal.SIGINT)
+    worker_init(0)  # finetune with one worker builds its env in this process
+    assert signal.getsignal(signal.SIGINT) is before
+    with mp.get_context("spawn").Pool(1, initializer=worker_init) as pool:
+        assert pool.map(_worker_sees_sigint_ignored, [0]) == [True]

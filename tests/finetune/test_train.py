@@ -1,6 +1,8 @@
 """End to end: a short PPO run on a tiny planner, its files and metrics, frozen weights, resume, seeds, workers."""
 
 import csv
+import math
+import signal
 
 import numpy as np
 import pytest
@@ -175,3 +177,66 @@ def test_held_exploration_trains_through_the_loop(tmp_path, tiny_checkpoint, tin
     before = planner_from_checkpoint(tiny_checkpoint)[0].state_dict()
     after = planner_from_checkpoint(tmp_path / "last.pt")[0].state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before if "decoder" in k or "head" in k)
+
+
+@pytest.mark.parametrize(("signum", "workers"), [(signal.SIGINT, 2), (signal.SIGTERM, 1)], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_after_its_iteration_with_last_pt_written(tmp_path, tiny_checkpoint, tiny_bench, monkeypatch,
+                                                                 recwarn, signum, workers):
+    """Ctrl-C or a kill in the middle of an iteration loses nothing: the iteration finishes and is logged, last.pt
+    holds it, the run stops as interrupted without its closing files (its collector workers shut down), and
+    --resume finishes the run."""
+    import d2p_rl.finetune.train as train
+
+    metrics_of = train.route_metrics
+
+    def signal_in_collection(batch):
+        if not calls:
+            signal.raise_signal(signum)
+        calls.append(1)
+        return metrics_of(batch)
+
+    calls: list[int] = []
+    monkeypatch.setattr(train, "route_metrics", signal_in_collection)
+    before = signal.getsignal(signum)
+    cfg = _cfg(tiny_bench, total_frames=300, checkpoint_every=10, workers=workers)  # last.pt at the end, or a stop
+    with pytest.raises(KeyboardInterrupt, match=r"after iteration 1; .*last\.pt holds it: continue the run with "
+                                                r"--resume"):
+        finetune(cfg, out=tmp_path, algo="ppo", checkpoint=str(tiny_checkpoint))
+    assert signal.getsignal(signum) == before  # the run gave the signal its handler back
+    last = load_checkpoint(tmp_path / "last.pt")
+    assert last["iteration"] == 1 and last["frames"] == 100 and math.isfinite(last["baseline_ds"])
+    assert [r["step"] for r in _rows(tmp_path)] == ["0", "1"]
+    assert not (tmp_path / "summary.json").exists() and not (tmp_path / "eval" / "summary.json").exists()
+    monkeypatch.setattr(train, "route_metrics", metrics_of)
+    summary = finetune(cfg, resume=str(tmp_path), checkpoint=str(tiny_checkpoint))
+    assert summary["iterations"] == 3 and summary["frames"] == 300
+    assert summary["baseline_ds"] == last["baseline_ds"]
+    assert [r["step"] for r in _rows(tmp_path)] == ["0", "1", "2", "3"]
+    assert not [w for w in recwarn if "--resume" in str(w.message)]
+
+
+def test_a_signal_in_the_starting_evaluation_stops_before_collecting(tmp_path, tiny_checkpoint, tiny_bench,
+                                                                     monkeypatch):
+    """A stop asked for while the starting policy is evaluated: last.pt at iteration 0 keeps its DS, the run
+    collects nothing, and the resumed run does not evaluate it again."""
+    import d2p_rl.finetune.train as train
+
+    evaluate = train.closed_loop_eval
+    evaluated: list[str] = []
+
+    def evaluate_then_signal(cfg, checkpoint, out):
+        evaluated.append(out.name)
+        result = evaluate(cfg, checkpoint, out)
+        if len(evaluated) == 1:
+            signal.raise_signal(signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(train, "closed_loop_eval", evaluate_then_signal)
+    cfg = _cfg(tiny_bench, total_frames=100)
+    with pytest.raises(KeyboardInterrupt, match="after iteration 0"):
+        finetune(cfg, out=tmp_path, algo="ppo", checkpoint=str(tiny_checkpoint))
+    last = load_checkpoint(tmp_path / "last.pt")
+    assert last["iteration"] == 0 and last["frames"] == 0 and math.isfinite(last["baseline_ds"])
+    summary = finetune(cfg, resume=str(tmp_path), checkpoint=str(tiny_checkpoint))
+    assert evaluated == ["iter_0000", "iter_0001"]  # the start once, then the end of the resumed run
+    assert summary["iterations"] == 1 and summary["baseline_ds"] == last["baseline_ds"]

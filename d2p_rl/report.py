@@ -11,6 +11,13 @@ the route-to-route spread that dominates the standard error of each DS on its ow
 episode share a scene, so the standard error is clustered by episode rather than treating every vehicle as
 independent.
 
+``--seeds`` compares planners over training seeds: each PATH is a comma-separated list of evaluations, one per
+training seed, in the same seed order for every label (``single=s0,s1,s2 d2p=d0,d1,d2``). For every policy after the
+first it gives the paired difference at each seed and their mean, with the standard error over seeds and a
+Student-t 95 % interval: the training seed, not the route, is the unit, since two runs of one recipe differ by more
+than the route-to-route spread of one evaluation (results, sessions 23-46: -7.8 to +10.1 DS between seeds, against a
+per-seed SE of 2.4-3.2). A claim that one recipe beats another is a claim about this mean.
+
 ``--outcomes`` adds how the routes ended (``routes.csv``): how many arrived, crashed, stood blocked, timed out or
 deviated, and on how many a connected vehicle was in a collision with another connected vehicle, overall and per
 scenario. Two planners with the same DS can lose it in opposite ways (jams at the give-way line or crashes
@@ -124,6 +131,57 @@ def paired_table(items: list[str], metric: str = "ds") -> str:
     return "\n".join(lines)
 
 
+def across_seeds(pairs: list[tuple[Path, Path]], metric: str = "ds") -> dict[str, dict]:
+    """The paired difference ``other - base`` of each training seed's evaluations (``pairs``: one (base, other)
+    summary pair per seed), overall (``"all"``) and per scenario: ``seeds`` (the per-seed means), their
+    ``mean``, the standard error over seeds ``se`` and the Student-t 95 % interval ``lo``-``hi`` (``nan`` with one
+    seed), and the ``base`` / ``other`` means over seeds."""
+    from scipy.stats import t as student_t
+
+    per_seed = [paired_difference(load_routes(b, metric), load_routes(o, metric), metric) for b, o in pairs]
+    names = set(per_seed[0])
+    if any(set(p) != names for p in per_seed):
+        raise ValueError(f"every seed's evaluations must hold the same scenarios; they hold "
+                         f"{[sorted(p) for p in per_seed]}")
+    out = {}
+    for name in names:
+        d = [p[name]["mean"] for p in per_seed]
+        n = len(d)
+        mean = sum(d) / n
+        se = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n) if n > 1 else math.nan
+        half = float(student_t.ppf(0.975, n - 1)) * se if n > 1 else math.nan
+        out[name] = {"seeds": d, "mean": mean, "se": se, "lo": mean - half, "hi": mean + half,
+                     "base": sum(p[name]["base"] for p in per_seed) / n,
+                     "other": sum(p[name]["other"] for p in per_seed) / n}
+    return out
+
+
+def seeds_table(items: list[str], metric: str = "ds") -> str:
+    """Markdown: for every policy after the first, its paired difference from the first at each training seed and
+    over seeds (:func:`across_seeds`); each item is ``LABEL=PATH,PATH,...``, one evaluation per seed."""
+    runs = [(label, [summary_path(p)[1] for p in paths.split(",")])
+            for label, paths in (item.partition("=")[::2] for item in items)]
+    (base_label, base), *others = runs
+    if not others or any(not paths for _, paths in runs):
+        raise SystemExit("report --seeds: give LABEL=PATH,PATH,... for at least two policies (the first is the "
+                         "baseline)")
+    lines = [f"| policy | vs | scenario | seeds | {metric} base | {metric} policy | difference | SE over seeds | "
+             "95 % interval (t) | per seed |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
+    for label, paths in others:
+        if len(paths) != len(base):
+            raise SystemExit(f"report --seeds: {label} has {len(paths)} evaluations, {base_label} {len(base)}; "
+                             "give one per training seed, in the same order")
+        try:
+            diff = across_seeds(list(zip(base, paths)), metric)
+        except ValueError as err:
+            raise SystemExit(f"report --seeds: {label} vs {base_label}: {err}") from None
+        for name, r in scenario_rows(diff):
+            lines.append(f"| {label} | {base_label} | {name} | {len(r['seeds'])} | {r['base']:.2f} | {r['other']:.2f} "
+                         f"| {r['mean']:+.2f} | {r['se']:.2f} | [{r['lo']:+.2f}, {r['hi']:+.2f}] | "
+                         f"{' / '.join(f'{x:+.2f}' for x in r['seeds'])} |")
+    return "\n".join(lines)
+
+
 OUTCOMES = ("arrived", "crashed", "blocked", "timeout", "deviated")
 """The route endings of ``envs.scoring`` (``STATUS`` less ``running``), in the order the outcome table lists them."""
 
@@ -187,17 +245,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--paired", action="store_true",
                         help="add the per-route difference of every policy from the first (routes.csv beside each)")
     parser.add_argument("--metric", default="ds", choices=["ds", "rc", "is", "mean_speed", "time_s"],
-                        help="metric of --paired (mean_speed [m/s] and time_s [s] need evaluations made since they "
-                             "were added to routes.csv)")
+                        help="metric of --paired and --seeds (mean_speed [m/s] and time_s [s] need evaluations made "
+                             "since they were added to routes.csv)")
     parser.add_argument("--outcomes", action="store_true",
                         help="add how the routes ended: arrived / crashed / blocked / timeout / deviated, and the "
                              "routes with a crash between connected vehicles (routes.csv beside each)")
+    parser.add_argument("--seeds", action="store_true",
+                        help="each PATH is PATH,PATH,...: one evaluation per training seed, in the same order for "
+                             "every label; prints the paired difference from the first at each seed and over seeds")
     args = parser.parse_args(argv)
-    text = table(load_summaries(args.summaries))
-    if args.outcomes:
-        text += "\n\n" + outcome_table(args.summaries)
-    if args.paired:
-        text += "\n\n" + paired_table(args.summaries, args.metric)
+    if args.seeds:
+        if args.outcomes or args.paired:
+            parser.error("--seeds prints its own table; --paired and --outcomes take one evaluation per label")
+        text = seeds_table(args.summaries, args.metric)
+    else:
+        text = table(load_summaries(args.summaries))
+        if args.outcomes:
+            text += "\n\n" + outcome_table(args.summaries)
+        if args.paired:
+            text += "\n\n" + paired_table(args.summaries, args.metric)
     print(text)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

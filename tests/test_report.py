@@ -123,3 +123,41 @@ def test_outcomes_are_the_scorers_route_endings():
     from d2p_rl.report import OUTCOMES
 
     assert set(OUTCOMES) == set(STATUS) - {"running"} and len(OUTCOMES) == len(set(OUTCOMES))
+
+
+def test_seeds_average_the_paired_differences_with_a_t_interval_over_seeds(tmp_path, capsys):
+    """--seeds: one paired difference per training seed, their mean, the SE over seeds (the seed is the unit) and
+    a Student-t interval; one seed has no SE."""
+    import math
+
+    import pytest
+
+    from d2p_rl.report import across_seeds
+
+    shifts = [4.0, -2.0, 10.0]  # per seed: the other planner's DS minus the base's, on every route
+    pairs = []
+    for i, shift in enumerate(shifts):
+        base = [("a", 1, "v0", 50.0 + i), ("a", 2, "v0", 70.0), ("b", 3, "v0", 40.0)]
+        _write_eval(tmp_path / f"base{i}", base)
+        _write_eval(tmp_path / f"new{i}", [(sc, sd, v, ds + shift + (5.0 if sc == "b" else 0.0))
+                                          for sc, sd, v, ds in base])
+        pairs.append((tmp_path / f"base{i}" / "summary.json", tmp_path / f"new{i}" / "summary.json"))
+    out = across_seeds(pairs)
+    a = out["a"]
+    assert a["seeds"] == pytest.approx(shifts) and a["mean"] == pytest.approx(4.0)
+    se = math.sqrt(((4 - 4) ** 2 + (-2 - 4) ** 2 + (10 - 4) ** 2) / 2 / 3)
+    assert a["se"] == pytest.approx(se) and a["hi"] - a["mean"] == pytest.approx(4.302653 * se, rel=1e-5)
+    assert out["b"]["mean"] == pytest.approx(9.0) and out["all"]["mean"] == pytest.approx(4.0 + 5.0 / 3)
+    assert a["base"] == pytest.approx(sum(50.0 + i + 70.0 for i in range(3)) / 6)
+    assert math.isnan(across_seeds(pairs[:1])["all"]["se"])
+
+    lists = [f"base={','.join(str(tmp_path / f'base{i}') for i in range(3))}",
+             f"new={','.join(str(tmp_path / f'new{i}') for i in range(3))}"]
+    assert main([*lists, "--seeds"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| new | base | a |"))
+    assert "| 3 |" in row and "+4.00" in row and "+4.00 / -2.00 / +10.00 |" in row
+    with pytest.raises(SystemExit, match="new has 2 evaluations, base 3"):
+        main([lists[0], f"new={tmp_path / 'new0'},{tmp_path / 'new1'}", "--seeds"])
+    with pytest.raises(SystemExit):
+        main([*lists, "--seeds", "--paired"])
+    assert "--paired and --outcomes take one evaluation per label" in capsys.readouterr().err

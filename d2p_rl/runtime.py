@@ -89,9 +89,9 @@ def worker_init(threads: int = 1) -> None:
     In a process ``multiprocessing`` started, SIGINT is ignored: Ctrl-C reaches the terminal's whole process
     group, and the parent decides what a stop means (``imitate`` and ``finetune`` finish their step and write
     ``last.pt``, ``collect`` keeps the episodes in progress). A worker that died of it would leave a pool's task
-    unanswered (``multiprocessing.Pool`` then waits for ever) or a collector's batch unfinished. SIGTERM keeps its
-    default: the pools stop their workers with it. Called in the parent (``finetune`` with one worker builds its
-    env there), it leaves the signals alone."""
+    unanswered (``multiprocessing.Pool`` does not notice, CPython issue 22393) or a collector's batch
+    unfinished. SIGTERM keeps its default: the pools stop their workers with it. Called in the parent
+    (``finetune`` with one worker builds its env there), it leaves the signals alone."""
     import torch
 
     tune_allocator()

@@ -434,7 +434,10 @@ def test_plan_response_measures_the_plan_change_on_the_samples_that_show_the_kin
     torch.testing.assert_close(change, reference, rtol=1e-5, atol=1e-6)
     single = build_planner(load_planner_config("tiny", "single")).eval()
     change, ego = plan_response(single, obs, single(obs).waypoints, "vrus")
-    assert bool((change[:4] > 0).all()) and bool((change[4:] == 0).all())  # it never reads the RSU raster
+    assert bool((change[:4] > 0).all())
+    # it never reads the RSU raster: no change beyond float noise (the erased samples run as a sub-batch, whose
+    # kernels can differ from the whole batch's: ~2e-8 m on an AVX-512 CPU; D2P's RSU-only change here is ~1e-5)
+    torch.testing.assert_close(change[4:], torch.zeros(4), rtol=0, atol=1e-7)
     none = {**obs, "bev": erased["bev"], "rsu_bev": erased["rsu_bev"]}
     assert plan_response(d2p, none, d2p(none).waypoints, "vrus")[0].numel() == 0
 

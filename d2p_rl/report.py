@@ -159,8 +159,10 @@ def across_seeds(pairs: list[tuple[Path, Path]], metric: str = "ds") -> dict[str
 def seeds_table(items: list[str], metric: str = "ds") -> str:
     """Markdown: for every policy after the first, its paired difference from the first at each training seed and
     over seeds (:func:`across_seeds`); each item is ``LABEL=PATH,PATH,...``, one evaluation per seed."""
-    runs = [(label, [summary_path(p)[1] for p in paths.split(",")])
-            for label, paths in (item.partition("=")[::2] for item in items)]
+    runs = []
+    for item in items:
+        label, _, paths = item.partition("=")
+        runs.append((label, [summary_path(p)[1] for p in paths.split(",") if p]))
     (base_label, base), *others = runs
     if not others or any(not paths for _, paths in runs):
         raise SystemExit("report --seeds: give LABEL=PATH,PATH,... for at least two policies (the first is the "

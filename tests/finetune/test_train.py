@@ -188,6 +188,7 @@ def test_a_signal_stops_after_its_iteration_with_last_pt_written(tmp_path, tiny_
     import d2p_rl.finetune.train as train
 
     metrics_of = train.route_metrics
+    calls: list[int] = []
 
     def signal_in_collection(batch):
         if not calls:
@@ -195,7 +196,6 @@ def test_a_signal_stops_after_its_iteration_with_last_pt_written(tmp_path, tiny_
         calls.append(1)
         return metrics_of(batch)
 
-    calls: list[int] = []
     monkeypatch.setattr(train, "route_metrics", signal_in_collection)
     before = signal.getsignal(signum)
     cfg = _cfg(tiny_bench, total_frames=300, checkpoint_every=10, workers=workers)  # last.pt at the end, or a stop

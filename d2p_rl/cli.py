@@ -64,7 +64,8 @@ COMMANDS: dict[str, Command] = {
                                              "help": "collector processes (MultiSyncCollector when > 1)"}}),
     "evaluate": Command("closed-loop benchmark of a policy: DS/RC/IS per scenario, summary.json, routes.csv",
                         "d2p_rl.evaluate:EvalConfig", "d2p_rl.evaluate:evaluate", "evaluate", flags={
-                            "--policy": {"default": None, "help": "a scripted policy: expert, route, idle"},
+                            "--policy": {"default": None, "help": "a scripted policy by its registry name, "
+                                         "e.g. expert (a wrong name lists them all)"},
                             "--checkpoint": {"default": None, "help": "a planner checkpoint (.pt) to drive with"},
                             "--benchmark": {"default": None, "help": "benchmark name in configs/eval/ or a path"},
                             "--episodes": {"default": None, "type": int, "help": "repetitions of every route"},
@@ -166,9 +167,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     name = args.command + (f" {args.target}" if getattr(args, "target", None) else "")
-    if name not in commands:
-        parser.parse_args([args.command, "-h"])
-        return 2
+    if name not in commands:  # a command with targets, given none (exits 2 with the usage)
+        targets = [n.partition(" ")[2] for n in commands if n.startswith(f"{args.command} ")]
+        parser.error(f"'{args.command}' needs a target; choose one of: {', '.join(targets)}")
     try:
         tune_allocator()
         run_command(name, args.config, args.overrides, args.out, **_flag_values(commands[name], args))

@@ -109,8 +109,10 @@ def merge_config(schema: type[T], data: dict | DictConfig | None = None, overrid
         raise _explain(err, base, origin) from None
     except ConfigError:
         raise
-    except ValueError as err:  # __post_init__ checks
-        raise ConfigError(f"{origin}: {err}") from None
+    except ValueError as err:  # __post_init__ checks, whose messages start with the field: "dagger.rounds=11 ..."
+        key = str(err).partition("=")[0]
+        given = [item for item in overrides if item.partition("=")[0] == key]
+        raise ConfigError(f"{err} (set by the override {given[-1]!r})" if given else f"{origin}: {err}") from None
     return obj  # type: ignore[return-value]
 
 
@@ -150,6 +152,13 @@ def check_range(field: str, value: float, lo: float | None = None, hi: float | N
         lo_s = "-inf" if lo is None else lo
         hi_s = "inf" if hi is None else hi
         raise ValueError(f"{field}={value!r} is out of range; allowed: [{lo_s}, {hi_s}]")
+
+
+def check_out_dir(out: Path | str | None, flag: str = "--out") -> None:
+    """Raise ConfigError when ``out`` names an existing file: a command checks it before its work, which would
+    otherwise fail only when it writes its results."""
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise ConfigError(f"{flag} {out} is a file, not a folder; choose another {flag}")
 
 
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -29,7 +29,16 @@ import numpy as np
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
-from d2p_rl.config import ConfigError, check_choice, check_range, config_root, merge_config, to_dict, to_yaml
+from d2p_rl.config import (
+    ConfigError,
+    check_choice,
+    check_out_dir,
+    check_range,
+    config_root,
+    merge_config,
+    to_dict,
+    to_yaml,
+)
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.core import COUNT_KEYS
 from d2p_rl.envs.policies import POLICIES, MixedPolicy
@@ -217,6 +226,7 @@ def _ensemble_of(policy_factory: PolicyFactory) -> dict | None:
 def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | None = None,
                     label: str | None = None) -> dict:
     """Run the benchmark with any policy factory; write ``summary.json`` and ``routes.csv`` to ``out``."""
+    check_out_dir(out)
     bench = load_benchmark(cfg.benchmark)
     env, channel = resolve_env(cfg, bench)
     jobs = [{"scenario": r.scenario, "seed": r.seed + e * SEED_STRIDE, "episode": e, "env": env,
@@ -256,6 +266,9 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
              benchmark: str | None = None, episodes: int | None = None, workers: int | None = None) -> dict:
     """``d2p-rl evaluate``: flags override the config's fields of the same name; ``checkpoint`` drives the
     vehicles with a trained planner instead of a scripted policy."""
+    if policy is not None and checkpoint is not None:
+        raise ConfigError(f"--policy {policy} and --checkpoint {checkpoint}: give one (a scripted policy or a "
+                          "planner checkpoint drives the vehicles)")
     updates = {k: v for k, v in {"policy": policy, "benchmark": benchmark, "episodes": episodes,
                                  "workers": workers}.items() if v is not None}
     if updates:

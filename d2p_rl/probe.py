@@ -31,7 +31,7 @@ import torch
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
-from d2p_rl.config import ConfigError, check_choice, check_range, to_yaml
+from d2p_rl.config import ConfigError, check_choice, check_out_dir, check_range, to_yaml
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.expert import ROAD_USER_KINDS
 from d2p_rl.envs.scenarios import SCENARIOS
@@ -90,6 +90,7 @@ def probe(cfg: ProbeConfig, out: Path | None = None, checkpoint: str | None = No
 
     if not checkpoint:
         raise ConfigError("probe needs --checkpoint: the planner checkpoint (.pt) to probe")
+    check_out_dir(out)
     factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble)
     cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"probe: {checkpoint}"))  # as evaluate does
     bench = load_benchmark(cfg.benchmark)

@@ -35,6 +35,8 @@ from pathlib import Path
 
 ROUTE_KEY = ("scenario", "seed", "episode", "vehicle")
 """Columns of ``routes.csv`` that name one vehicle route of a benchmark."""
+SUMMARY_KEYS = ("n_routes", "ds", "rc", "is")
+"""What the table reads of a ``d2p-rl evaluate`` summary.json."""
 
 
 def summary_path(item: str) -> tuple[str, Path]:
@@ -52,7 +54,16 @@ def load_summaries(items: list[str]) -> dict[str, dict]:
         label, p = summary_path(item)
         if not p.is_file():
             raise SystemExit(f"report: no summary at {p}")
-        out[label] = json.loads(p.read_text())
+        try:
+            summary = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise SystemExit(f"report: {p} is not JSON ({err})") from None
+        missing = [k for k in SUMMARY_KEYS if k not in summary] if isinstance(summary, dict) else list(SUMMARY_KEYS)
+        if missing:
+            nested = p.parent / "eval" / "summary.json"  # an imitate run's closing evaluation
+            hint = f"; its closing evaluation is {nested}" if nested.is_file() else ""
+            raise SystemExit(f"report: {p} is not a `d2p-rl evaluate` summary (no {', '.join(missing)}){hint}")
+        out[label] = summary
     return out
 
 

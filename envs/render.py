@@ -20,7 +20,7 @@ from PIL import Image, ImageDraw
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
-from d2p_rl.config import check_choice, check_range, to_yaml
+from d2p_rl.config import check_choice, check_out_dir, check_range, to_yaml
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.core import RSU_POSE, V2XParallelEnv
 from d2p_rl.envs.policies import POLICIES
@@ -213,6 +213,7 @@ def render_episode(cfg: RenderConfig, out: Path | None = None, checkpoint: Path 
     """Run one episode of ``cfg.policy``, or of the planner in ``checkpoint`` driving every vehicle with its
     plans fused as ``cfg.ensemble`` says (as ``d2p-rl evaluate --checkpoint`` drives it), and write
     ``episode.<format>``, ``trace.csv`` (:func:`trace_rows`), ``config.yaml`` and ``summary.json`` to ``out``."""
+    check_out_dir(out)
     if checkpoint is not None:
         from d2p_rl.imitation.policy import CheckpointPolicyFactory, drawn_for  # torch only when a planner drives
 

@@ -44,7 +44,16 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
-from d2p_rl.config import load_config, merge_config, run_config, to_dict, to_yaml, warn_resume_changes
+from d2p_rl.config import (
+    ConfigError,
+    check_out_dir,
+    load_config,
+    merge_config,
+    run_config,
+    to_dict,
+    to_yaml,
+    warn_resume_changes,
+)
 from d2p_rl.envs.scoring import STATUS
 from d2p_rl.finetune.algorithms import AlgoContext, OnPolicyAlgorithm, build_algorithm
 from d2p_rl.finetune.config import FinetuneConfig
@@ -281,7 +290,10 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         warn_resume_changes(out, run_config(out), cfg, RESUME_MAY_CHANGE)
         last = load_checkpoint(out / "last.pt")
     elif not cfg.checkpoint:
-        raise ValueError("finetune needs a starting planner: --checkpoint PATH (or checkpoint=PATH)")
+        raise ConfigError("finetune needs a starting planner: --checkpoint PATH (or checkpoint=PATH)")
+    elif not Path(cfg.checkpoint).is_file():  # before the run folder is made: a typo leaves no empty run behind
+        raise CheckpointError(f"checkpoint not found: {cfg.checkpoint}")
+    check_out_dir(out)
     out = Path(out) if out is not None else _default_out()
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))

@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
-from d2p_rl.config import ConfigError, check_choice, check_range, config_changes, to_dict, to_yaml
+from d2p_rl.config import ConfigError, check_choice, check_out_dir, check_range, config_changes, to_dict, to_yaml
 from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
@@ -665,6 +665,10 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     leftover temporary directories are removed and the missing episodes are collected. Without it,
     ``out`` must not hold a dataset yet. Prints and returns throughput (samples/s) and bytes per sample.
     """
+    if resume and (out is None or not Path(out).is_dir()):
+        raise ConfigError("--resume continues the collection in --out: "
+                          + ("give --out" if out is None else f"there is no folder {out}"))
+    check_out_dir(out)
     root = Path(out) if out is not None else _default_out()
     if cfg.driver:  # DAgger: the env draws the rasters as the driving planner was trained to read them
         from d2p_rl.checkpoint import load_checkpoint

@@ -12,7 +12,7 @@ import torch
 
 from d2p_rl import spaces as S
 from d2p_rl.checkpoint import load_checkpoint, load_state_strict
-from d2p_rl.config import CheckpointError, merge_config
+from d2p_rl.config import CheckpointError, ConfigError, merge_config
 from d2p_rl.envs.world import pose_of
 from d2p_rl.imitation.ensemble import EnsembleConfig, PlanEnsemble
 from d2p_rl.model import build_planner
@@ -62,7 +62,7 @@ def check_observation(observation: dict[str, float | str], env_config, what: str
     if bad:
         key, have = next(iter(bad.items()))
         want = format_observation(observation[key])
-        raise ValueError(f"{what} was trained on rasters drawn with env.{key}={want}; this env draws "
+        raise ConfigError(f"{what} was trained on rasters drawn with env.{key}={want}; this env draws "
                          f"env.{key}={format_observation(have)} (pass env.{key}={want})")
 
 
@@ -80,7 +80,7 @@ def planner_from_checkpoint(path: Path | str) -> tuple[torch.nn.Module, dict]:
     """Rebuild the planner a checkpoint was trained with and load its weights."""
     ckpt = load_checkpoint(path)
     if "model" not in ckpt or "model_config" not in ckpt:
-        raise ValueError(f"{path} is not a planner checkpoint (needs 'model' and 'model_config')")
+        raise CheckpointError(f"{path} is not a planner checkpoint (needs 'model' and 'model_config')")
     planner = build_planner(merge_config(PlannerConfig, ckpt["model_config"], origin=f"{path}: model_config"))
     load_state_strict(planner, ckpt["model"], what=str(path))
     planner.eval()

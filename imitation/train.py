@@ -42,6 +42,7 @@ from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_stric
 from d2p_rl.config import (
     ConfigError,
     check_choice,
+    check_out_dir,
     check_range,
     load_config,
     run_config,
@@ -317,6 +318,11 @@ class ImitateConfig:
         check_range("max_steps", self.max_steps, 0)
         check_range("batch_size", self.batch_size, 1)
         check_range("val_fraction", self.val_fraction, 0.0, 0.9)
+        check_range("val_batches", self.val_batches, 0)
+        check_range("min_future", self.min_future, 0, S.T_FUTURE)
+        check_range("seed", self.seed, 0, 2**32 - 1)
+        check_range("threads", self.threads, 0)
+        check_range("eval_workers", self.eval_workers, 1)
         check_choice("device", self.device, ["auto", "cpu", "cuda"])
         check_range("num_workers", self.num_workers, 0)
         check_choice("precision", self.precision, ["fp32", "bf16", "auto"])
@@ -352,7 +358,7 @@ def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device='cuda' but CUDA is not available; use device=auto or device=cpu")
+        raise ConfigError("device='cuda' but CUDA is not available; use device=auto or device=cpu")
     return torch.device(name)
 
 
@@ -893,6 +899,8 @@ def imitate(cfg: ImitateConfig, out: Path | None = None, data: Path | str | None
     init: Path | None = Path(cfg.init) if cfg.init else None
     if init is not None and not init.is_file():
         raise ConfigError(f"init={cfg.init!r}: no such checkpoint file (a planner's best.pt or last.pt)")
+    check_out_dir(out, "--resume" if resume is not None else "--out")
+    check_run_config(cfg)
     main = init_distributed(_device(cfg.device)).main  # joined before collecting: the ranks wait for rank 0
     if main:  # first of all, so that a run killed in its collection resumes with its own config
         out.mkdir(parents=True, exist_ok=True)
@@ -1003,7 +1011,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         torch.set_num_threads(cfg.threads)
     ddp = init_distributed(device)
     if ddp.world > 1 and cfg.batch_size % ddp.world:
-        raise ValueError(f"batch_size={cfg.batch_size} must be divisible by the {ddp.world} DDP processes")
+        raise ConfigError(f"batch_size={cfg.batch_size} must be divisible by the {ddp.world} DDP processes")
     if ddp.main:
         out.mkdir(parents=True, exist_ok=True)
         if not final:
@@ -1019,7 +1027,8 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                       f"drives with version {FOLLOWER_VERSION}, so the planner learns plans for another follower "
                       "than the one its closed-loop evaluation uses (collect the data again to match)", stacklevel=2)
     if len(dataset) == 0:
-        raise ValueError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples")
+        raise ConfigError(f"dataset {', '.join(str(r) for r in roots)} has no usable samples "
+                          f"(min_future={cfg.min_future})")
     observation = dataset_observation(parts)
     scenario_weight = scenario_weight_table(cfg.loss.scenario_weights, dataset.scenario_names)
     with_contrast = [bool(d.manifest.get("config", {}).get("contrast")) for d in parts]  # collect contrast=...
@@ -1057,10 +1066,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
 
     # model, clusters, optimiser ----------------------------------------------------------------------
     mcfg = planner_config(cfg)
-    for name, p in (("ego_blackout", cfg.ego_blackout), ("shadow.p", cfg.shadow.p)):  # they hide from the ego
-        if p > 0 and mcfg.fusion == "none":
-            raise ConfigError(f"{name}={p} hides road users the road stream would show, but the model "
-                              f"({' + '.join(cfg.model)}) has fusion='none' (no road stream); set {name}=0")
+    check_model_fits(cfg, mcfg)
     planner = build_planner(mcfg).to(device)
     start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
     ckpt = load_checkpoint(out / "last.pt") if resume else None
@@ -1076,11 +1082,6 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         feats = dataset.column("curvature", train_idx).astype(np.float64)
         c, s = fit_maneuver_clusters(feats, cfg.loss.n_clusters, cfg.seed)
         centres, scale = torch.from_numpy(c), torch.from_numpy(s)
-    for name in ("ego_tokenizer", "road_tokenizer"):
-        ffn = getattr(mcfg, name).ffn
-        if ffn.kind == "moe" and ffn.n_experts != cfg.loss.n_clusters and cfg.loss.router_anneal_steps > 0:
-            raise ValueError(f"loss.n_clusters={cfg.loss.n_clusters} must equal {name}.ffn.n_experts="
-                             f"{ffn.n_experts}: each maneuver cluster supervises one expert")
     top_k = {"ego": mcfg.ego_tokenizer.ffn.top_k, "road": mcfg.road_tokenizer.ffn.top_k}
     n_experts = max(mcfg.ego_tokenizer.ffn.n_experts, mcfg.road_tokenizer.ffn.n_experts)
     precision = resolve_precision(cfg.precision, device)
@@ -1280,11 +1281,47 @@ def specialisation_report(out: Path, val: dict, n_experts: int) -> dict:
     return report
 
 
+def closing_eval_config(cfg: ImitateConfig):  # -> EvalConfig (imported lazily: evaluate imports the env stack)
+    """The closing evaluation's config: ``cfg.eval_config`` with ``cfg.eval_benchmark`` and ``cfg.eval_workers``."""
+    from d2p_rl.evaluate import EvalConfig
+
+    return load_config(EvalConfig, "evaluate", cfg.eval_config,
+                       [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
+
+
+def check_model_fits(cfg: ImitateConfig, mcfg: PlannerConfig) -> None:
+    """The training options that need a part of the model: the ego-hiding augmentations need a road stream, the
+    router supervision one maneuver cluster per expert."""
+    for name, p in (("ego_blackout", cfg.ego_blackout), ("shadow.p", cfg.shadow.p)):  # they hide from the ego
+        if p > 0 and mcfg.fusion == "none":
+            raise ConfigError(f"{name}={p} hides road users the road stream would show, but the model "
+                              f"({' + '.join(cfg.model)}) has fusion='none' (no road stream); set {name}=0")
+    for name in ("ego_tokenizer", "road_tokenizer"):
+        ffn = getattr(mcfg, name).ffn
+        if ffn.kind == "moe" and ffn.n_experts != cfg.loss.n_clusters and cfg.loss.router_anneal_steps > 0:
+            raise ConfigError(f"loss.n_clusters={cfg.loss.n_clusters} must equal {name}.ffn.n_experts="
+                              f"{ffn.n_experts}: each maneuver cluster supervises one expert")
+
+
+def check_run_config(cfg: ImitateConfig) -> None:
+    """Resolve, before any work, what the run reads only later: the model configs and overrides (read when the
+    training starts, after the data collection), the dataset config when the run collects (or DAgger rounds
+    collect) with it, and the closing evaluation's config and benchmark (read after the whole training). A wrong
+    name then fails at once with the message naming it, not after half an hour."""
+    check_model_fits(cfg, planner_config(cfg))
+    if not cfg.data_dir or cfg.dagger.rounds > 0:
+        from d2p_rl.imitation.collect import CollectConfig
+
+        load_config(CollectConfig, "collect", cfg.data, cfg.data_overrides)
+    if cfg.eval_benchmark:
+        from d2p_rl.evaluate import load_benchmark
+
+        load_benchmark(closing_eval_config(cfg).benchmark)
+
+
 def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path) -> dict:
     """Evaluate ``checkpoint`` in closed loop on ``cfg.eval_benchmark``; the summary lands in ``out``."""
-    from d2p_rl.evaluate import EvalConfig, evaluate_checkpoint
+    from d2p_rl.evaluate import evaluate_checkpoint
 
-    ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
-                       [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
-    s = evaluate_checkpoint(ecfg, checkpoint, out, label=f"checkpoint {checkpoint.name}")
+    s = evaluate_checkpoint(closing_eval_config(cfg), checkpoint, out, label=f"checkpoint {checkpoint.name}")
     return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed", "wall_s")}  # wall_s: evaluate's own clock

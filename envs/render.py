@@ -58,6 +58,7 @@ class RenderConfig:
         check_choice("policy", self.policy, list(POLICIES))
         check_choice("format", self.format, ["gif", "mp4"])
         check_range("max_steps", self.max_steps, 0)
+        check_range("seed", self.seed, 0)
         check_range("view_radius", self.view_radius, 5.0)
         check_range("scale", self.scale, 0.5, 20.0)
         check_range("fps", self.fps, 1)

@@ -45,6 +45,7 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         check_range("ppo.epochs", self.epochs, 1)
+        check_range("ppo.seed", self.seed, 0, 2**32 - 1)
         check_range("ppo.minibatch_size", self.minibatch_size, 1)
         check_range("ppo.clip_epsilon", self.clip_epsilon, 0.0, 1.0)
         check_range("ppo.gamma", self.gamma, 0.0, 1.0)
@@ -105,6 +106,7 @@ class FinetuneConfig:
 
         check_choice("algo", self.algo, sorted(ALGORITHMS))
         check_range("train_seed_start", self.train_seed_start, 0)
+        check_range("seed", self.seed, 0, 2**32 - 1)  # numpy's seed range
         if self.train_seed_end <= self.train_seed_start:
             raise ValueError(f"train_seed_end={self.train_seed_end} must exceed train_seed_start="
                              f"{self.train_seed_start}")

@@ -71,6 +71,16 @@ def test_out_that_is_a_file(argv, fake_data, tmp_path, capsys):
     assert f"--out {path} is a file, not a folder" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, expected", [
+    (["finetune", "--config", "smoke", "seed=-1"], "seed=-1 is out of range"),
+    (["finetune", "--config", "smoke", "ppo.seed=-1"], "ppo.seed=-1 is out of range"),
+    (["render", "--config", "smoke", "seed=-1"], "seed=-1 is out of range"),
+], ids=["finetune", "finetune-ppo", "render"])
+def test_negative_seed(argv, expected, capsys):
+    assert main(argv) == 2
+    assert expected in capsys.readouterr().err
+
+
 def test_finetune_needs_an_existing_checkpoint(tmp_path, capsys):
     assert main(["finetune", "--config", "smoke", "--out", str(tmp_path / "a")]) == 2
     assert "finetune needs a starting planner: --checkpoint" in capsys.readouterr().err

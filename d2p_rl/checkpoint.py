@@ -52,9 +52,13 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # truncated or foreign files
-        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from None
+        raise CheckpointError(f"cannot read checkpoint {path} (not a file torch.save wrote, or cut short): {err}"
+                              ) from None
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path} holds a {type(ckpt).__name__}, not a checkpoint (a dict of weights, config...)")
+    return ckpt
 
 
 def load_state_strict(model: nn.Module, state: dict[str, torch.Tensor], what: str = "checkpoint") -> None:

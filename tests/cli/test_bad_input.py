@@ -98,6 +98,20 @@ def test_evaluate_checkpoint_that_is_not_a_planner(tmp_path, capsys):
     assert "checkpoint error" in err and "is not a planner checkpoint (needs 'model' and 'model_config')" in err
 
 
+@pytest.mark.parametrize("content, expected", [
+    (b"# notes, not a checkpoint", "not a file torch.save wrote"),
+    (None, "holds a Tensor, not a checkpoint"),
+], ids=["text", "tensor"])
+def test_checkpoint_that_is_not_a_torch_dict(content, expected, tmp_path, capsys):
+    path = tmp_path / "x.pt"
+    if content is None:
+        torch.save(torch.zeros(2), path)
+    else:
+        path.write_bytes(content)
+    assert main(["evaluate", "--config", "smoke", "--checkpoint", str(path)]) == 2
+    assert expected in capsys.readouterr().err
+
+
 def test_evaluate_policy_and_checkpoint_together(tmp_path, capsys):
     assert main(["evaluate", "--config", "smoke", "--policy", "expert", "--checkpoint", str(tmp_path / "x.pt")]) == 2
     assert "--policy expert and --checkpoint" in capsys.readouterr().err

@@ -665,9 +665,8 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     leftover temporary directories are removed and the missing episodes are collected. Without it,
     ``out`` must not hold a dataset yet. Prints and returns throughput (samples/s) and bytes per sample.
     """
-    if resume and (out is None or not Path(out).is_dir()):
-        raise ConfigError("--resume continues the collection in --out: "
-                          + ("give --out" if out is None else f"there is no folder {out}"))
+    if resume and out is None:  # an empty or missing --out starts fresh (scripts may always pass --resume)
+        raise ConfigError("--resume continues the collection in --out: give --out (the default folder is a new one)")
     check_out_dir(out)
     root = Path(out) if out is not None else _default_out()
     if cfg.driver:  # DAgger: the env draws the rasters as the driving planner was trained to read them

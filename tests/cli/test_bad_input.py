@@ -124,11 +124,9 @@ def test_bench_without_target(capsys):
     assert "'bench' needs a target; choose one of: env, planner" in capsys.readouterr().err
 
 
-def test_collect_resume_needs_a_folder(tmp_path, capsys):
+def test_collect_resume_needs_out(capsys):
     assert main(["collect", "--config", "smoke", "--resume"]) == 2
     assert "--resume continues the collection in --out: give --out" in capsys.readouterr().err
-    assert main(["collect", "--config", "smoke", "--resume", "--out", str(tmp_path / "nosuch")]) == 2
-    assert f"there is no folder {tmp_path / 'nosuch'}" in capsys.readouterr().err
 
 
 def test_report_rejects_what_is_not_an_evaluation(tmp_path):

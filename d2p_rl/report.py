@@ -58,7 +58,7 @@ def load_summaries(items: list[str]) -> dict[str, dict]:
             summary = json.loads(p.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise SystemExit(f"report: {p} is not JSON ({err})") from None
-        missing = [k for k in SUMMARY_KEYS if k not in summary] if isinstance(summary, dict) else list(SUMMARY_KEYS)
+        missing = [k for k in SUMMARY_KEYS if not isinstance(summary, dict) or k not in summary]
         if missing:
             nested = p.parent / "eval" / "summary.json"  # an imitate run's closing evaluation
             hint = f"; its closing evaluation is {nested}" if nested.is_file() else ""

@@ -43,7 +43,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
-from d2p_rl.checkpoint import CheckpointError, load_checkpoint, load_state_strict, save_checkpoint
+from d2p_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from d2p_rl.config import (
     ConfigError,
     check_out_dir,
@@ -61,10 +61,8 @@ from d2p_rl.finetune.env import EnvFactory, check_disjoint_seeds
 from d2p_rl.finetune.features import GROUP, PlannerSplit, freeze_for_finetuning
 from d2p_rl.finetune.modules import build_actor, build_critic, build_policy, uses_held_noise
 from d2p_rl.imitation.losses import router_stats
-from d2p_rl.imitation.policy import drawn_for, observation_settings
+from d2p_rl.imitation.policy import drawn_for, observation_settings, planner_from_checkpoint
 from d2p_rl.imitation.train import MetricsLog
-from d2p_rl.model import build_planner
-from d2p_rl.model.config import PlannerConfig
 from d2p_rl.model.planner import Planner
 from d2p_rl.signals import Interrupted, StopRequest
 
@@ -89,14 +87,7 @@ def apply_flags(cfg: FinetuneConfig, **flags: Any) -> FinetuneConfig:
     return merge_config(FinetuneConfig, {**asdict(cfg), **updates}, origin="finetune flags")
 
 
-def load_planner(path: Path | str) -> tuple[Planner, dict]:
-    """A planner checkpoint (imitation or fine-tuning) -> (planner, checkpoint dict)."""
-    ckpt = load_checkpoint(path)
-    if "model" not in ckpt or "model_config" not in ckpt:
-        raise CheckpointError(f"{path} is not a planner checkpoint (needs 'model' and 'model_config')")
-    planner = build_planner(merge_config(PlannerConfig, ckpt["model_config"], origin=f"{path}: model_config"))
-    load_state_strict(planner, ckpt["model"], what=str(path))
-    return planner.eval(), ckpt
+load_planner = planner_from_checkpoint  # a planner checkpoint (imitation or fine-tuning) -> (planner, checkpoint)
 
 
 def trainable_names(planner: Planner) -> list[str]:
@@ -291,12 +282,8 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         last = load_checkpoint(out / "last.pt")
     elif not cfg.checkpoint:
         raise ConfigError("finetune needs a starting planner: --checkpoint PATH (or checkpoint=PATH)")
-    elif not Path(cfg.checkpoint).is_file():  # before the run folder is made: a typo leaves no empty run behind
-        raise CheckpointError(f"checkpoint not found: {cfg.checkpoint}")
     check_out_dir(out)
     out = Path(out) if out is not None else _default_out()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(to_yaml(cfg))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -306,6 +293,8 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
 
     # planner: frozen trunk, trainable decoder + routers; the imitation policy as the anchor's reference ------
     planner, ckpt = load_planner(out / "last.pt" if last is not None else cfg.checkpoint)
+    out.mkdir(parents=True, exist_ok=True)  # once the inputs are good: a bad checkpoint leaves no run folder
+    (out / "config.yaml").write_text(to_yaml(cfg))
     model_config = ckpt["model_config"]
     observation = observation_settings(ckpt)
     cfg = replace(cfg, env=drawn_for(cfg.env, observation, f"finetune: {cfg.checkpoint or out}"))

@@ -1065,8 +1065,7 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         dataset.load_into_memory()
 
     # model, clusters, optimiser ----------------------------------------------------------------------
-    mcfg = planner_config(cfg)
-    check_model_fits(cfg, mcfg)
+    mcfg = planner_config(cfg)  # imitate checked it fits the training options (check_run_config)
     planner = build_planner(mcfg).to(device)
     start_step, start_epoch, stage, best_ade = 0, 0, 1, math.inf
     ckpt = load_checkpoint(out / "last.pt") if resume else None

@@ -43,7 +43,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
-from d2p_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from d2p_rl.checkpoint import CheckpointError, save_checkpoint
 from d2p_rl.config import (
     ConfigError,
     check_out_dir,
@@ -273,13 +273,11 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     :data:`RESUME_MAY_CHANGE` (other changes are warned about).
     """
     cfg = apply_flags(cfg, algo=algo, checkpoint=checkpoint, workers=workers)
-    last = None
     if resume is not None:
         out = Path(resume)
         if not (out / "last.pt").is_file():
             raise CheckpointError(f"--resume {out}: no last.pt there")
         warn_resume_changes(out, run_config(out), cfg, RESUME_MAY_CHANGE)
-        last = load_checkpoint(out / "last.pt")
     elif not cfg.checkpoint:
         raise ConfigError("finetune needs a starting planner: --checkpoint PATH (or checkpoint=PATH)")
     check_out_dir(out)
@@ -292,7 +290,8 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         check_disjoint_seeds((cfg.train_seed_start, cfg.train_seed_end), cfg.eval_benchmark, _eval_episodes(cfg))
 
     # planner: frozen trunk, trainable decoder + routers; the imitation policy as the anchor's reference ------
-    planner, ckpt = load_planner(out / "last.pt" if last is not None else cfg.checkpoint)
+    planner, ckpt = load_planner(out / "last.pt" if resume is not None else cfg.checkpoint)
+    last = ckpt if resume is not None else None  # the run's own state: one read of last.pt
     out.mkdir(parents=True, exist_ok=True)  # once the inputs are good: a bad checkpoint leaves no run folder
     (out / "config.yaml").write_text(to_yaml(cfg))
     model_config = ckpt["model_config"]
@@ -360,7 +359,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     stop = StopRequest().install()
 
     def halt_if_asked() -> None:
-        if stop.pending:
+        if stop.pending:  # written again even if the iteration just saved: an evaluation's last.pt predates best_ds
             save_checkpoint(out / "last.pt", payload())
             raise Interrupted(f"stopped by {stop.name} after iteration {iteration}; {out / 'last.pt'} holds it: "
                               "continue the run with --resume")

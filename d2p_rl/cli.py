@@ -70,6 +70,8 @@ COMMANDS: dict[str, Command] = {
                             "--benchmark": {"default": None, "help": "benchmark name in configs/eval/ or a path"},
                             "--episodes": {"default": None, "type": int, "help": "repetitions of every route"},
                             "--workers": {"default": None, "type": int, "help": "parallel processes"},
+                            "--resume": {"default": None, "help": "the --out folder of an interrupted evaluation "
+                                         "to finish: its config.yaml and policy, its finished episodes kept"},
                         }),
     "probe": Command("how far a planner's plans move when the road users the RSU shows first are erased",
                      "d2p_rl.probe:ProbeConfig", "d2p_rl.probe:probe", "probe",

@@ -10,11 +10,17 @@ Each entry is one episode; every connected vehicle in it drives (and is scored o
 benchmark of E entries with N vehicles scores E x N routes per repetition. Metrics follow the CARLA
 leaderboard: DS, RC and IS are means over routes of each. A route whose episode raises is reported as
 failed with its error and the others continue.
+
+With ``--out DIR`` each finished episode's rows are appended to ``DIR/routes.jsonl`` as it ends, so a killed or
+stopped evaluation (SIGINT / SIGTERM stop it at once, keeping what finished) loses only the episodes under way:
+``d2p-rl evaluate --resume DIR`` runs the others with the recorded config and policy and writes the summary an
+uninterrupted run would have written (every episode is seeded, so its rows do not depend on when it ran).
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -34,8 +40,10 @@ from d2p_rl.config import (
     check_choice,
     check_out_dir,
     check_range,
+    config_changes,
     config_root,
     merge_config,
+    run_config,
     to_dict,
     to_yaml,
 )
@@ -46,6 +54,7 @@ from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
 from d2p_rl.imitation.ensemble import EnsembleConfig
 from d2p_rl.runtime import worker_init
+from d2p_rl.signals import Interrupted, StopRequest
 
 STATUS_NAMES = {v: k for k, v in STATUS.items()}
 
@@ -162,6 +171,63 @@ def run_route(job: dict) -> list[dict]:
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
 
 
+def _run_indexed(item: tuple[int, dict]) -> tuple[int, list[dict]]:
+    """:func:`run_route` for a pool whose results arrive in any order: the job's index beside its rows."""
+    return item[0], run_route(item[1])
+
+
+PARTIAL = "routes.jsonl"  # an unfinished evaluation: a header line, then one line per finished episode
+RESUME_MAY_CHANGE = ("workers",)  # config keys a resumed evaluation may change (the rows do not depend on them)
+
+
+def read_partial(path: Path) -> tuple[dict, dict[int, list[dict]], float]:
+    """An unfinished evaluation's ``routes.jsonl``: its header, the rows of each finished episode by job index and
+    the wall seconds spent so far. A torn last line (the process killed while writing it) is dropped: that episode
+    runs again."""
+    lines = path.read_text().splitlines()
+    try:
+        header = json.loads(lines[0])["header"]
+    except (IndexError, ValueError, KeyError, TypeError):
+        raise ConfigError(f"{path} is not an evaluation's {PARTIAL} (no header line)") from None
+    done: dict[int, list[dict]] = {}
+    wall = 0.0
+    for n, line in enumerate(lines[1:], start=2):
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            if n == len(lines):
+                break
+            raise ConfigError(f"{path}: line {n} is not JSON (only the last line may be torn)") from None
+        done[entry["job"]] = entry["rows"]
+        wall = entry["wall_s"]
+    return header, done, wall
+
+
+def _resume_state(out: Path, cfg: EvalConfig, header: dict) -> tuple[dict[int, list[dict]], float]:
+    """The finished episodes of the evaluation in ``out``, after checking it is this one: the same config but
+    :data:`RESUME_MAY_CHANGE`, the same episodes and the same policy (a checkpoint by its contents)."""
+    path = out / PARTIAL
+    if not path.is_file():
+        finished = (out / "summary.json").is_file()
+        raise ConfigError(f"--resume {out}: " + ("the evaluation there finished (summary.json); nothing to resume"
+                                                 if finished else f"no {PARTIAL} there (not an evaluation folder)"))
+    changes = config_changes(run_config(out), cfg, RESUME_MAY_CHANGE)
+    if changes:
+        raise ConfigError(f"--resume {out}: the config differs from the one the evaluation started with ("
+                          + "; ".join(changes) + f"); only {', '.join(RESUME_MAY_CHANGE)} may change")
+    recorded, done, wall = read_partial(path)
+    if recorded.get("jobs") != header["jobs"]:
+        raise ConfigError(f"--resume {out}: the benchmark's episodes differ from the ones recorded in {path} "
+                          f"(benchmark={cfg.benchmark}, episodes={cfg.episodes}: was its file edited?)")
+    same = (recorded.get("sha256") == header.get("sha256") if "sha256" in header or "sha256" in recorded
+            else recorded.get("policy") == header["policy"])
+    if not same:
+        raise ConfigError(f"--resume {out}: it evaluated {recorded.get('policy')!r}"
+                          + (" (another file's contents)" if "sha256" in header else "")
+                          + f", not {header['policy']!r}")
+    return done, wall
+
+
 def summarise(rows: list[dict]) -> dict:
     """Leaderboard aggregation overall and per scenario, plus infractions per km."""
     ok = [r for r in rows if r["status"] != "failed"]
@@ -224,65 +290,138 @@ def _ensemble_of(policy_factory: PolicyFactory) -> dict | None:
 
 
 def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | None = None,
-                    label: str | None = None) -> dict:
-    """Run the benchmark with any policy factory; write ``summary.json`` and ``routes.csv`` to ``out``."""
+                    label: str | None = None, resume: bool = False, stop: StopRequest | None = None,
+                    source: dict[str, str] | None = None) -> dict:
+    """Run the benchmark with any policy factory; write ``summary.json`` and ``routes.csv`` to ``out``.
+
+    With ``out`` the finished episodes go to ``out/routes.jsonl`` as they end (removed once the summary is
+    written); ``resume`` continues from it (:func:`_resume_state` checks that it is the same evaluation).
+    ``stop`` (installed by the caller) ends the run at once when a signal asks, keeping the finished
+    episodes; ``source`` identifies the policy in that file beyond ``label`` (a checkpoint's ``sha256``)."""
     check_out_dir(out)
     bench = load_benchmark(cfg.benchmark)
     env, channel = resolve_env(cfg, bench)
     jobs = [{"scenario": r.scenario, "seed": r.seed + e * SEED_STRIDE, "episode": e, "env": env,
              "channel": channel, "policy_factory": policy_factory, "traffic": cfg.traffic}
             for e in range(cfg.episodes) for r in bench.routes]
-    rows: list[dict] = []
+    header = {"policy": label or cfg.policy, **(source or {}),
+              "jobs": [[j["scenario"], j["seed"], j["episode"]] for j in jobs]}
+    done: dict[int, list[dict]] = {}
+    prior_s = 0.0
+    log = None
+    if out is not None:
+        out = Path(out)
+        if resume:
+            done, prior_s = _resume_state(out, cfg, header)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.yaml").write_text(to_yaml(cfg))
+        with open(out / PARTIAL, "w") as f:  # the header and what finished (a torn last line dropped)
+            f.write(json.dumps({"header": header}) + "\n")
+            for i, r in sorted(done.items()):
+                f.write(json.dumps({"job": i, "rows": r, "wall_s": prior_s}) + "\n")
+        log = open(out / PARTIAL, "a")  # noqa: SIM115 (closed below, also when stopped)
+    elif resume:
+        raise ConfigError("--resume needs the evaluation's folder")
+    todo = [i for i in range(len(jobs)) if i not in done]
     t0 = time.perf_counter()
-    with tqdm(total=len(jobs), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
-        if cfg.workers > 1:
-            with mp.get_context("spawn").Pool(cfg.workers, initializer=worker_init) as pool:
-                for r in pool.imap(run_route, jobs):
-                    rows += r
+
+    def record(i: int, r: list[dict]) -> None:
+        done[i] = r
+        if log is not None:
+            log.write(json.dumps({"job": i, "rows": r, "wall_s": prior_s + time.perf_counter() - t0}) + "\n")
+            log.flush()
+
+    def asked() -> bool:
+        return stop is not None and stop.pending
+
+    try:
+        with tqdm(total=len(jobs), initial=len(done), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
+            if cfg.workers > 1 and todo:
+                with mp.get_context("spawn").Pool(cfg.workers, initializer=worker_init) as pool:
+                    results = pool.imap_unordered(_run_indexed, [(i, jobs[i]) for i in todo])
+                    for _ in todo:
+                        while not asked():  # poll: a stop must not wait on a worker a group-wide SIGTERM killed
+                            try:
+                                record(*results.next(timeout=0.5))
+                                bar.update()
+                                break
+                            except mp.TimeoutError:
+                                continue
+                        if asked():
+                            break
+            else:
+                for i in todo:
+                    record(i, run_route(jobs[i]))
                     bar.update()
-        else:
-            for job in jobs:
-                rows += run_route(job)
-                bar.update()
+                    if asked():
+                        break
+    finally:
+        if log is not None:
+            log.close()
+    if len(done) < len(jobs):
+        kept = f"{out / PARTIAL} holds them: continue with --resume {out}" if out is not None else \
+            "nothing was written (no --out)"
+        raise Interrupted(f"stopped by {stop.name if stop else 'request'} after {len(done)} of {len(jobs)} "
+                          f"episodes; {kept}")
+    rows = [r for i in range(len(jobs)) for r in done[i]]
     summary = summarise(rows)
     summary.update({"benchmark": cfg.benchmark, "policy": label or cfg.policy, "episodes": cfg.episodes,
-                    "n_vehicles": env["n_vehicles"], "wall_s": time.perf_counter() - t0,
+                    "n_vehicles": env["n_vehicles"], "wall_s": prior_s + time.perf_counter() - t0,
                     "channel": channel, "ensemble": _ensemble_of(policy_factory), "traffic": cfg.traffic or None})
     print_table(summary)
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         with open(out / "routes.csv", "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
-        (out / "config.yaml").write_text(to_yaml(cfg))
+        (out / PARTIAL).unlink()
         print(f"wrote {out / 'summary.json'} and {out / 'routes.csv'}")
     return summary
 
 
 def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None, checkpoint: str | None = None,
-             benchmark: str | None = None, episodes: int | None = None, workers: int | None = None) -> dict:
+             benchmark: str | None = None, episodes: int | None = None, workers: int | None = None,
+             resume: str | None = None) -> dict:
     """``d2p-rl evaluate``: flags override the config's fields of the same name; ``checkpoint`` drives the
-    vehicles with a trained planner instead of a scripted policy."""
+    vehicles with a trained planner instead of a scripted policy; ``resume`` is the folder of an interrupted
+    evaluation to finish (its config.yaml, which the CLI loads, and its policy or checkpoint). SIGINT / SIGTERM
+    stop the run at once, keeping the finished episodes in ``--out``."""
     if policy is not None and checkpoint is not None:
         raise ConfigError(f"--policy {policy} and --checkpoint {checkpoint}: give one (a scripted policy or a "
                           "planner checkpoint drives the vehicles)")
+    if resume is not None:
+        if out is not None and Path(out).resolve() != Path(resume).resolve():
+            raise ConfigError(f"--resume {resume} continues the evaluation in that folder; --out {out} names another")
+        out = Path(resume)
+        if checkpoint is None and policy is None and (out / PARTIAL).is_file():
+            checkpoint = read_partial(out / PARTIAL)[0].get("checkpoint")  # the recorded planner drives on
     updates = {k: v for k, v in {"policy": policy, "benchmark": benchmark, "episodes": episodes,
                                  "workers": workers}.items() if v is not None}
     if updates:
         cfg = merge_config(EvalConfig, {**asdict(cfg), **updates}, origin="evaluate flags")
-    if checkpoint is not None:
-        return evaluate_checkpoint(cfg, checkpoint, out, label=f"checkpoint {checkpoint}")
-    return evaluate_policy(cfg, POLICIES[cfg.policy], out)
+    with StopRequest() as stop:
+        if checkpoint is not None:
+            return evaluate_checkpoint(cfg, checkpoint, out, label=f"checkpoint {checkpoint}",
+                                       resume=resume is not None, stop=stop)
+        return evaluate_policy(cfg, POLICIES[cfg.policy], out, resume=resume is not None, stop=stop)
+
+
+def file_sha256(path: Path | str) -> str:
+    """The hex SHA-256 of a file's bytes: which checkpoint an evaluation ran, whatever its path."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | None = None,
-                        label: str | None = None) -> dict:
+                        label: str | None = None, resume: bool = False, stop: StopRequest | None = None) -> dict:
     """Run the benchmark with a trained planner driving every vehicle, its plans fused as ``cfg.ensemble`` says."""
     from d2p_rl.imitation.policy import CheckpointPolicyFactory, drawn_for
 
     factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble)
     cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"evaluate: {checkpoint}"))
-    return evaluate_policy(cfg, factory, out, label=label)
+    source = {"checkpoint": str(checkpoint), "sha256": file_sha256(checkpoint)} if out is not None else None
+    return evaluate_policy(cfg, factory, out, label=label, resume=resume, stop=stop, source=source)

@@ -1,13 +1,21 @@
-"""Closed-loop evaluation: files and keys, failure isolation, expert beats the scripted baselines."""
+"""Closed-loop evaluation: files and keys, failure isolation, expert beats the scripted baselines, a stopped
+evaluation resumes to the uninterrupted result."""
 
 import csv
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
+import d2p_rl.evaluate as ev
 from d2p_rl.cli import main
-from d2p_rl.config import ConfigError, merge_config
-from d2p_rl.evaluate import EvalConfig, evaluate, evaluate_policy, load_benchmark
+from d2p_rl.config import ConfigError, merge_config, run_config
+from d2p_rl.evaluate import EvalConfig, evaluate, evaluate_policy, load_benchmark, read_partial
 
 
 def test_evaluate_two_routes_writes_promised_files(tmp_path):
@@ -111,3 +119,109 @@ def test_traffic_drives_the_others_and_scores_vehicle_0_only(tmp_path):
     assert evaluate(merge_config(EvalConfig, {"benchmark": "smoke", "workers": 1}), policy="idle")["traffic"] is None
     with pytest.raises(ConfigError, match="traffic='teleport'"):
         merge_config(EvalConfig, {"traffic": "teleport"})
+
+
+def _stop_after(monkeypatch, n: int, signum: int = signal.SIGTERM) -> list[int]:
+    """Patch the serial route runner to signal this process after its ``n``-th episode; returns the call log."""
+    real, calls = ev.run_route, []
+
+    def run(job):
+        rows = real(job)
+        calls.append(job["seed"])
+        if len(calls) == n:
+            os.kill(os.getpid(), signum)
+        return rows
+
+    monkeypatch.setattr(ev, "run_route", run)
+    return calls
+
+
+def _same_summary(a: Path, b: Path) -> None:
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    sa.pop("wall_s"), sb.pop("wall_s")
+    assert sa == sb
+    assert (a / "routes.csv").read_text() == (b / "routes.csv").read_text()
+
+
+def test_a_stopped_evaluation_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    assert main(["evaluate", "--config", "smoke", "--episodes", "2", "--out", str(ref)]) == 0
+    assert not (ref / ev.PARTIAL).exists()  # a finished evaluation leaves only its results
+    calls = _stop_after(monkeypatch, 2)
+    assert main(["evaluate", "--config", "smoke", "--episodes", "2", "--out", str(run)]) == 130
+    assert "stopped by SIGTERM after 2 of 4 episodes" in capsys.readouterr().err
+    assert not (run / "summary.json").exists()
+    lines = (run / ev.PARTIAL).read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[0])["header"]["policy"] == "expert"
+    with open(run / ev.PARTIAL, "a") as f:
+        f.write('{"job": 3, "rows": [{"scen')  # killed while writing an episode: that one runs again
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler was given back
+    calls.clear()
+    assert main(["evaluate", "--resume", str(run)]) == 0  # its own config.yaml and policy
+    assert len(calls) == 2  # only the episodes that had not finished
+    _same_summary(ref, run)
+    assert not (run / ev.PARTIAL).exists()
+
+
+def test_resume_refuses_another_evaluation_naming_what_differs(tmp_path, monkeypatch, capsys):
+    run = tmp_path / "run"
+    _stop_after(monkeypatch, 1)
+    assert main(["evaluate", "--config", "smoke", "--out", str(run)]) == 130
+    capsys.readouterr()
+    assert main(["evaluate", "--resume", str(run), "--episodes", "3"]) == 2
+    assert "episodes: 1 -> 3" in capsys.readouterr().err
+    assert main(["evaluate", "--resume", str(run), "--policy", "idle"]) == 2
+    assert "policy: 'expert' -> 'idle'" in capsys.readouterr().err
+    assert main(["evaluate", "--resume", str(run), "--out", str(tmp_path / "other")]) == 2
+    assert "names another" in capsys.readouterr().err
+    cfg = merge_config(EvalConfig, json.loads(json.dumps(run_config(run))))
+    header = {**read_partial(run / ev.PARTIAL)[0], "checkpoint": "b.pt", "sha256": "0" * 64}
+    with pytest.raises(ConfigError, match="another file's contents"):
+        ev._resume_state(run, cfg, header)
+    with pytest.raises(ConfigError, match="episodes differ"):
+        ev._resume_state(run, cfg, {**header, "jobs": header["jobs"][:1]})
+    monkeypatch.undo()
+    assert main(["evaluate", "--resume", str(run), "workers=1"]) == 0  # resources may change
+    assert main(["evaluate", "--resume", str(run)]) == 2
+    assert "finished (summary.json); nothing to resume" in capsys.readouterr().err
+    assert main(["evaluate", "--resume", str(tmp_path / "nothing")]) == 2
+
+
+def _live_members(pgid: int) -> list[int]:
+    """The processes of group ``pgid`` that are still running (not zombies), from /proc."""
+    live = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            live.append(int(stat.parent.name))
+    return live
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process groups from /proc")
+def test_sigterm_to_the_process_group_stops_a_pooled_evaluation_that_resumes(tmp_path):
+    """A scheduler's SIGTERM reaches every process of the job, pool workers too: the parent stops at once
+    with what finished (it does not wait on a dead worker's episode), and --resume completes it."""
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    cmd = [sys.executable, "-m", "d2p_rl", "evaluate", "--config", "smoke", "--episodes", "3"]
+    proc = subprocess.Popen([*cmd, "--workers", "2", "--out", str(run)], start_new_session=True, cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    partial = run / ev.PARTIAL
+    deadline = time.monotonic() + 120
+    while not (partial.is_file() and len(partial.read_text().splitlines()) >= 2):
+        assert proc.poll() is None and time.monotonic() < deadline, "no episode finished"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "continue with --resume" in err and "Traceback" not in err
+    deadline = time.monotonic() + 10
+    while _live_members(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _live_members(proc.pid)  # no worker left behind (zombies wait for their reaper, not on us)
+    assert not (run / "summary.json").exists()
+    assert main(["evaluate", "--resume", str(run), "workers=1"]) == 0
+    assert main(["evaluate", "--config", "smoke", "--episodes", "3", "--out", str(ref)]) == 0
+    _same_summary(ref, run)

@@ -219,12 +219,13 @@ def _resume_state(out: Path, cfg: EvalConfig, header: dict) -> tuple[dict[int, l
     if recorded.get("jobs") != header["jobs"]:
         raise ConfigError(f"--resume {out}: the benchmark's episodes differ from the ones recorded in {path} "
                           f"(benchmark={cfg.benchmark}, episodes={cfg.episodes}: was its file edited?)")
-    same = (recorded.get("sha256") == header.get("sha256") if "sha256" in header or "sha256" in recorded
-            else recorded.get("policy") == header["policy"])
-    if not same:
-        raise ConfigError(f"--resume {out}: it evaluated {recorded.get('policy')!r}"
-                          + (" (another file's contents)" if "sha256" in header else "")
-                          + f", not {header['policy']!r}")
+    if "sha256" in header and "sha256" in recorded:
+        if recorded["sha256"] != header["sha256"]:
+            raise ConfigError(f"--resume {out}: the checkpoint {header['checkpoint']} is not the file it evaluated "
+                              f"({recorded['checkpoint']}): another file's contents (sha256 {header['sha256'][:12]} "
+                              f"against {recorded['sha256'][:12]})")
+    elif recorded.get("policy") != header["policy"] or "sha256" in header or "sha256" in recorded:
+        raise ConfigError(f"--resume {out}: it evaluated {recorded.get('policy')!r}, not {header['policy']!r}")
     return done, wall
 
 
@@ -390,20 +391,21 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
     if policy is not None and checkpoint is not None:
         raise ConfigError(f"--policy {policy} and --checkpoint {checkpoint}: give one (a scripted policy or a "
                           "planner checkpoint drives the vehicles)")
+    label = f"checkpoint {checkpoint}" if checkpoint is not None else None
     if resume is not None:
         if out is not None and Path(out).resolve() != Path(resume).resolve():
             raise ConfigError(f"--resume {resume} continues the evaluation in that folder; --out {out} names another")
         out = Path(resume)
         if checkpoint is None and policy is None and (out / PARTIAL).is_file():
-            checkpoint = read_partial(out / PARTIAL)[0].get("checkpoint")  # the recorded planner drives on
+            recorded = read_partial(out / PARTIAL)[0]  # the recorded planner drives on, under its label
+            checkpoint, label = recorded.get("checkpoint"), recorded.get("policy")
     updates = {k: v for k, v in {"policy": policy, "benchmark": benchmark, "episodes": episodes,
                                  "workers": workers}.items() if v is not None}
     if updates:
         cfg = merge_config(EvalConfig, {**asdict(cfg), **updates}, origin="evaluate flags")
     with StopRequest() as stop:
         if checkpoint is not None:
-            return evaluate_checkpoint(cfg, checkpoint, out, label=f"checkpoint {checkpoint}",
-                                       resume=resume is not None, stop=stop)
+            return evaluate_checkpoint(cfg, checkpoint, out, label=label, resume=resume is not None, stop=stop)
         return evaluate_policy(cfg, POLICIES[cfg.policy], out, resume=resume is not None, stop=stop)
 
 
@@ -423,5 +425,6 @@ def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | Non
 
     factory = CheckpointPolicyFactory(checkpoint, cfg.ensemble)
     cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"evaluate: {checkpoint}"))
-    source = {"checkpoint": str(checkpoint), "sha256": file_sha256(checkpoint)} if out is not None else None
+    source = ({"checkpoint": str(Path(checkpoint).resolve()), "sha256": file_sha256(checkpoint)}
+              if out is not None else None)
     return evaluate_policy(cfg, factory, out, label=label, resume=resume, stop=stop, source=source)

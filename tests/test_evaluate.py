@@ -175,9 +175,9 @@ def test_resume_refuses_another_evaluation_naming_what_differs(tmp_path, monkeyp
     assert main(["evaluate", "--resume", str(run), "--out", str(tmp_path / "other")]) == 2
     assert "names another" in capsys.readouterr().err
     cfg = merge_config(EvalConfig, json.loads(json.dumps(run_config(run))))
-    header = {**read_partial(run / ev.PARTIAL)[0], "checkpoint": "b.pt", "sha256": "0" * 64}
-    with pytest.raises(ConfigError, match="another file's contents"):
-        ev._resume_state(run, cfg, header)
+    header = read_partial(run / ev.PARTIAL)[0]
+    with pytest.raises(ConfigError, match="it evaluated 'expert', not 'checkpoint b.pt'"):
+        ev._resume_state(run, cfg, {**header, "policy": "checkpoint b.pt", "checkpoint": "b.pt", "sha256": "0" * 64})
     with pytest.raises(ConfigError, match="episodes differ"):
         ev._resume_state(run, cfg, {**header, "jobs": header["jobs"][:1]})
     monkeypatch.undo()
@@ -224,4 +224,29 @@ def test_sigterm_to_the_process_group_stops_a_pooled_evaluation_that_resumes(tmp
     assert not (run / "summary.json").exists()
     assert main(["evaluate", "--resume", str(run), "workers=1"]) == 0
     assert main(["evaluate", "--config", "smoke", "--episodes", "3", "--out", str(ref)]) == 0
+    _same_summary(ref, run)
+
+
+def test_a_checkpoints_evaluation_resumes_with_its_planner_and_refuses_another_file(tmp_path, monkeypatch, capsys):
+    from d2p_rl.checkpoint import save_checkpoint
+    from d2p_rl.config import to_dict
+    from d2p_rl.model import build_planner, load_planner_config
+
+    def write(path: Path, seed: int) -> None:
+        mcfg = load_planner_config("tiny", overrides=[f"seed={seed}"])
+        save_checkpoint(path, {"model": build_planner(mcfg).state_dict(), "model_config": to_dict(mcfg)})
+
+    ckpt, ref, run = tmp_path / "planner.pt", tmp_path / "ref", tmp_path / "run"
+    write(ckpt, 0)
+    assert main(["evaluate", "--config", "smoke", "--checkpoint", str(ckpt), "--out", str(ref)]) == 0
+    calls = _stop_after(monkeypatch, 1)
+    assert main(["evaluate", "--config", "smoke", "--checkpoint", str(ckpt), "--out", str(run)]) == 130
+    write(ckpt, 1)  # the same path, another planner: its rows would not be this evaluation's
+    capsys.readouterr()
+    assert main(["evaluate", "--resume", str(run)]) == 2
+    assert "another file's contents" in capsys.readouterr().err
+    write(ckpt, 0)
+    calls.clear()
+    assert main(["evaluate", "--resume", str(run)]) == 0  # the recorded checkpoint drives, under its label
+    assert len(calls) == 1
     _same_summary(ref, run)

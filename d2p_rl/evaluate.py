@@ -11,8 +11,9 @@ benchmark of E entries with N vehicles scores E x N routes per repetition. Metri
 leaderboard: DS, RC and IS are means over routes of each. A route whose episode raises is reported as
 failed with its error and the others continue.
 
-With ``--out DIR`` each finished episode's rows are appended to ``DIR/routes.jsonl`` as it ends, so a killed or
-stopped evaluation (SIGINT / SIGTERM stop it at once, keeping what finished) loses only the episodes under way:
+With ``--out DIR`` each finished episode's rows are appended to ``DIR/routes.jsonl`` as it ends, so a killed
+evaluation loses only the episodes under way and a stopped one nothing (SIGINT / SIGTERM cancel the episodes not
+started and let those under way finish):
 ``d2p-rl evaluate --resume DIR`` runs the others with the recorded config and policy and writes the summary an
 uninterrupted run would have written (every episode is seeded, so its rows do not depend on when it ran).
 """
@@ -27,6 +28,8 @@ import multiprocessing as mp
 import time
 import traceback
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -171,9 +174,32 @@ def run_route(job: dict) -> list[dict]:
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
 
 
-def _run_indexed(item: tuple[int, dict]) -> tuple[int, list[dict]]:
-    """:func:`run_route` for a pool whose results arrive in any order: the job's index beside its rows."""
-    return item[0], run_route(item[1])
+def _run_pooled(workers: int, jobs: dict[int, dict], record: Callable[[int, list[dict]], None], bar: tqdm,
+                asked: Callable[[], bool], out: Path | None) -> None:
+    """Run ``jobs`` (by index) in ``workers`` spawned processes, recording each as it finishes. When ``asked()``
+    turns true the episodes not started are cancelled and those under way finish and are recorded. A worker that
+    dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its episode unanswered
+    (``multiprocessing.Pool`` waits for it forever): after a stop request that is the stop, otherwise an error."""
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
+        pending = {pool.submit(run_route, job): i for i, job in jobs.items()}
+        try:
+            while pending and not asked():
+                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)  # poll for a stop
+                for future in finished:
+                    record(pending.pop(future), future.result())
+                    bar.update()
+            if pending:  # stopped: cancel what has not started, keep what finishes
+                pool.shutdown(wait=True, cancel_futures=True)
+                for future, i in pending.items():
+                    if not future.cancelled() and future.exception() is None:
+                        record(i, future.result())
+                        bar.update()
+        except BrokenProcessPool as err:
+            if asked():
+                return
+            kept = f"; the finished episodes are in {out / PARTIAL}: continue with --resume {out}" if out else ""
+            raise RuntimeError(f"an evaluation worker process died (killed by a signal or out of memory){kept}") \
+                from err
 
 
 PARTIAL = "routes.jsonl"  # an unfinished evaluation: a header line, then one line per finished episode
@@ -297,8 +323,9 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
 
     With ``out`` the finished episodes go to ``out/routes.jsonl`` as they end (removed once the summary is
     written); ``resume`` continues from it (:func:`_resume_state` checks that it is the same evaluation).
-    ``stop`` (installed by the caller) ends the run at once when a signal asks, keeping the finished
-    episodes; ``source`` identifies the policy in that file beyond ``label`` (a checkpoint's ``sha256``)."""
+    ``stop`` (installed by the caller) ends the run when a signal asks: no episode starts after it, those under
+    way finish and are kept; ``source`` identifies the policy in that file beyond ``label`` (a checkpoint's
+    ``sha256``)."""
     check_out_dir(out)
     bench = load_benchmark(cfg.benchmark)
     env, channel = resolve_env(cfg, bench)
@@ -338,18 +365,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     try:
         with tqdm(total=len(jobs), initial=len(done), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
             if cfg.workers > 1 and todo:
-                with mp.get_context("spawn").Pool(cfg.workers, initializer=worker_init) as pool:
-                    results = pool.imap_unordered(_run_indexed, [(i, jobs[i]) for i in todo])
-                    for _ in todo:
-                        while not asked():  # poll: a stop must not wait on a worker a group-wide SIGTERM killed
-                            try:
-                                record(*results.next(timeout=0.5))
-                                bar.update()
-                                break
-                            except mp.TimeoutError:
-                                continue
-                        if asked():
-                            break
+                _run_pooled(cfg.workers, {i: jobs[i] for i in todo}, record, bar, asked, out)
             else:
                 for i in todo:
                     record(i, run_route(jobs[i]))
@@ -387,7 +403,7 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
     """``d2p-rl evaluate``: flags override the config's fields of the same name; ``checkpoint`` drives the
     vehicles with a trained planner instead of a scripted policy; ``resume`` is the folder of an interrupted
     evaluation to finish (its config.yaml, which the CLI loads, and its policy or checkpoint). SIGINT / SIGTERM
-    stop the run at once, keeping the finished episodes in ``--out``."""
+    stop the run after the episodes under way, keeping every finished one in ``--out``."""
     if policy is not None and checkpoint is not None:
         raise ConfigError(f"--policy {policy} and --checkpoint {checkpoint}: give one (a scripted policy or a "
                           "planner checkpoint drives the vehicles)")

@@ -202,8 +202,8 @@ def _live_members(pgid: int) -> list[int]:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process groups from /proc")
 def test_sigterm_to_the_process_group_stops_a_pooled_evaluation_that_resumes(tmp_path):
-    """A scheduler's SIGTERM reaches every process of the job, pool workers too: the parent stops at once
-    with what finished (it does not wait on a dead worker's episode), and --resume completes it."""
+    """A scheduler's SIGTERM reaches every process of the job, pool workers too: the parent stops with what
+    finished (it does not wait on a dead worker's episode), and --resume completes it."""
     ref, run = tmp_path / "ref", tmp_path / "run"
     cmd = [sys.executable, "-m", "d2p_rl", "evaluate", "--config", "smoke", "--episodes", "3"]
     proc = subprocess.Popen([*cmd, "--workers", "2", "--out", str(run)], start_new_session=True, cwd=tmp_path,
@@ -250,3 +250,22 @@ def test_a_checkpoints_evaluation_resumes_with_its_planner_and_refuses_another_f
     assert main(["evaluate", "--resume", str(run)]) == 0  # the recorded checkpoint drives, under its label
     assert len(calls) == 1
     _same_summary(ref, run)
+
+
+class DiesOnVruEmerging:
+    """A policy whose process is killed (as the OOM killer would) when its episode is a `vru_emerging` one."""
+
+    def reset(self, env):
+        if env.scenario.name == "vru_emerging":
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    def act(self, env, obs):
+        return {a: [[0.0, 0.0]] * 10 for a in env.agents if a in env.vehicles}
+
+
+def test_a_dead_worker_fails_the_evaluation_instead_of_hanging_it(tmp_path):
+    cfg = merge_config(EvalConfig, {"benchmark": "smoke", "workers": 2})
+    with pytest.raises(RuntimeError, match="worker process died.*continue with --resume"):
+        evaluate_policy(cfg, DiesOnVruEmerging, tmp_path / "out")
+    assert not (tmp_path / "out" / "summary.json").exists()
+    assert json.loads((tmp_path / "out" / ev.PARTIAL).read_text().splitlines()[0])["header"]

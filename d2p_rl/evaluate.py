@@ -25,6 +25,7 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
+import os
 import time
 import traceback
 from collections.abc import Callable
@@ -174,32 +175,57 @@ def run_route(job: dict) -> list[dict]:
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
 
 
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """End a pool's worker processes now (what ``multiprocessing.Pool.terminate`` does): an error or a second
+    signal must not wait for the episodes under way. ``terminate_workers`` is public from Python 3.14."""
+    if hasattr(pool, "terminate_workers"):
+        pool.terminate_workers()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
+
+
 def _run_pooled(workers: int, jobs: dict[int, dict], record: Callable[[int, list[dict]], None], bar: tqdm,
-                asked: Callable[[], bool], out: Path | None) -> None:
-    """Run ``jobs`` (by index) in ``workers`` spawned processes, recording each as it finishes. When ``asked()``
-    turns true the episodes not started are cancelled and those under way finish and are recorded. A worker that
-    dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its episode unanswered
-    (``multiprocessing.Pool`` waits for it forever): after a stop request that is the stop, otherwise an error."""
+                asked: Callable[[], bool]) -> None:
+    """Run ``jobs`` (by index) in ``workers`` spawned processes, one episode in flight per worker, recording each
+    as it finishes. Once ``asked()`` turns true no episode starts and those under way finish and are recorded. A
+    worker that dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its episode
+    unanswered (``multiprocessing.Pool`` waits for it forever): after a stop request that is the stop, otherwise
+    :class:`WorkerDied`. Any other exception (a second signal) ends the workers at once."""
+    queue = list(jobs.items())
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
-        pending = {pool.submit(run_route, job): i for i, job in jobs.items()}
         try:
-            while pending and not asked():
-                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)  # poll for a stop
+            pending: dict = {}
+            while queue or pending:
+                while queue and len(pending) < workers and not asked():
+                    i, job = queue.pop(0)
+                    pending[pool.submit(run_route, job)] = i
+                if not pending:
+                    break
+                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)  # short: polls for a stop
+                broken = None
                 for future in finished:
-                    record(pending.pop(future), future.result())
-                    bar.update()
-            if pending:  # stopped: cancel what has not started, keep what finishes
-                pool.shutdown(wait=True, cancel_futures=True)
-                for future, i in pending.items():
-                    if not future.cancelled() and future.exception() is None:
+                    i = pending.pop(future)
+                    if future.exception() is None:
                         record(i, future.result())
                         bar.update()
-        except BrokenProcessPool as err:
-            if asked():
-                return
-            kept = f"; the finished episodes are in {out / PARTIAL}: continue with --resume {out}" if out else ""
-            raise RuntimeError(f"an evaluation worker process died (killed by a signal or out of memory){kept}") \
-                from err
+                    else:
+                        broken = future.exception()
+                if broken is not None:
+                    if isinstance(broken, BrokenProcessPool) and asked():
+                        return
+                    if isinstance(broken, BrokenProcessPool):
+                        raise WorkerDied("an evaluation worker process died (killed by a signal or out of "
+                                         "memory)") from broken
+                    raise broken  # run_route reports a route's own errors as rows: this is the pool's
+        except BaseException:
+            _stop_workers(pool)
+            raise
+
+
+class WorkerDied(RuntimeError):
+    """An evaluation worker process ended without answering (killed): the pool cannot finish the benchmark."""
 
 
 PARTIAL = "routes.jsonl"  # an unfinished evaluation: a header line, then one line per finished episode
@@ -229,30 +255,33 @@ def read_partial(path: Path) -> tuple[dict, dict[int, list[dict]], float]:
     return header, done, wall
 
 
-def _resume_state(out: Path, cfg: EvalConfig, header: dict) -> tuple[dict[int, list[dict]], float]:
-    """The finished episodes of the evaluation in ``out``, after checking it is this one: the same config but
-    :data:`RESUME_MAY_CHANGE`, the same episodes and the same policy (a checkpoint by its contents)."""
+def _resume_state(out: Path, cfg: EvalConfig, header: dict) -> tuple[dict, dict[int, list[dict]], float]:
+    """The recorded header, finished episodes and wall seconds of the evaluation in ``out``, after checking that
+    it is this one: the same policy (a checkpoint by its contents), the same config but :data:`RESUME_MAY_CHANGE`,
+    the same episodes on the same env and channel settings (the benchmark file's included)."""
     path = out / PARTIAL
     if not path.is_file():
         finished = (out / "summary.json").is_file()
         raise ConfigError(f"--resume {out}: " + ("the evaluation there finished (summary.json); nothing to resume"
                                                  if finished else f"no {PARTIAL} there (not an evaluation folder)"))
-    changes = config_changes(run_config(out), cfg, RESUME_MAY_CHANGE)
-    if changes:
-        raise ConfigError(f"--resume {out}: the config differs from the one the evaluation started with ("
-                          + "; ".join(changes) + f"); only {', '.join(RESUME_MAY_CHANGE)} may change")
     recorded, done, wall = read_partial(path)
-    if recorded.get("jobs") != header["jobs"]:
-        raise ConfigError(f"--resume {out}: the benchmark's episodes differ from the ones recorded in {path} "
-                          f"(benchmark={cfg.benchmark}, episodes={cfg.episodes}: was its file edited?)")
-    if "sha256" in header and "sha256" in recorded:
+    if "sha256" in header and "sha256" in recorded:  # first: another planner also draws other rasters (env.*)
         if recorded["sha256"] != header["sha256"]:
             raise ConfigError(f"--resume {out}: the checkpoint {header['checkpoint']} is not the file it evaluated "
                               f"({recorded['checkpoint']}): another file's contents (sha256 {header['sha256'][:12]} "
                               f"against {recorded['sha256'][:12]})")
     elif recorded.get("policy") != header["policy"] or "sha256" in header or "sha256" in recorded:
         raise ConfigError(f"--resume {out}: it evaluated {recorded.get('policy')!r}, not {header['policy']!r}")
-    return done, wall
+    changes = config_changes(run_config(out), cfg, RESUME_MAY_CHANGE)
+    if changes:
+        raise ConfigError(f"--resume {out}: the config differs from the one the evaluation started with ("
+                          + "; ".join(changes) + f"); only {', '.join(RESUME_MAY_CHANGE)} may change")
+    for key in ("jobs", "env", "channel"):
+        if recorded.get(key) != json.loads(json.dumps(header[key])):
+            raise ConfigError(f"--resume {out}: the benchmark's {'episodes' if key == 'jobs' else key + ' settings'} "
+                              f"differ from the ones recorded in {path} (benchmark={cfg.benchmark}: was its file "
+                              "edited?)")
+    return recorded, done, wall
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -322,17 +351,18 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     """Run the benchmark with any policy factory; write ``summary.json`` and ``routes.csv`` to ``out``.
 
     With ``out`` the finished episodes go to ``out/routes.jsonl`` as they end (removed once the summary is
-    written); ``resume`` continues from it (:func:`_resume_state` checks that it is the same evaluation).
-    ``stop`` (installed by the caller) ends the run when a signal asks: no episode starts after it, those under
-    way finish and are kept; ``source`` identifies the policy in that file beyond ``label`` (a checkpoint's
-    ``sha256``)."""
+    written); ``resume`` continues from it (:func:`_resume_state` checks that it is the same evaluation; the
+    summary keeps the recorded policy label). ``stop`` (installed by the caller) ends the run when a signal asks:
+    no episode starts after it, those under way finish and are kept; ``source`` identifies the policy in that
+    file beyond ``label`` (a checkpoint's ``sha256``)."""
     check_out_dir(out)
     bench = load_benchmark(cfg.benchmark)
     env, channel = resolve_env(cfg, bench)
     jobs = [{"scenario": r.scenario, "seed": r.seed + e * SEED_STRIDE, "episode": e, "env": env,
              "channel": channel, "policy_factory": policy_factory, "traffic": cfg.traffic}
             for e in range(cfg.episodes) for r in bench.routes]
-    header = {"policy": label or cfg.policy, **(source or {}),
+    label = label or cfg.policy
+    header = {"policy": label, **(source or {}), "env": env, "channel": channel,
               "jobs": [[j["scenario"], j["seed"], j["episode"]] for j in jobs]}
     done: dict[int, list[dict]] = {}
     prior_s = 0.0
@@ -340,17 +370,22 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     if out is not None:
         out = Path(out)
         if resume:
-            done, prior_s = _resume_state(out, cfg, header)
+            recorded, done, prior_s = _resume_state(out, cfg, header)
+            label = header["policy"] = recorded["policy"]  # e.g. the checkpoint as first spelt
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.yaml").write_text(to_yaml(cfg))
-        with open(out / PARTIAL, "w") as f:  # the header and what finished (a torn last line dropped)
+        tmp = out / f".{PARTIAL}.tmp"  # the header and what finished (a torn last line dropped), swapped in whole
+        with open(tmp, "w") as f:
             f.write(json.dumps({"header": header}) + "\n")
             for i, r in sorted(done.items()):
                 f.write(json.dumps({"job": i, "rows": r, "wall_s": prior_s}) + "\n")
+        os.replace(tmp, out / PARTIAL)
         log = open(out / PARTIAL, "a")  # noqa: SIM115 (closed below, also when stopped)
     elif resume:
         raise ConfigError("--resume needs the evaluation's folder")
     todo = [i for i in range(len(jobs)) if i not in done]
+    resume_hint = f"{out / PARTIAL} holds them: continue with d2p-rl evaluate --resume {out}" if out is not None \
+        else "nothing was written (no --out)"
     t0 = time.perf_counter()
 
     def record(i: int, r: list[dict]) -> None:
@@ -363,26 +398,28 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
         return stop is not None and stop.pending
 
     try:
-        with tqdm(total=len(jobs), initial=len(done), desc=f"evaluate {label or cfg.policy}", unit="route") as bar:
+        with tqdm(total=len(jobs), initial=len(done), desc=f"evaluate {label}", unit="route") as bar:
             if cfg.workers > 1 and todo:
-                _run_pooled(cfg.workers, {i: jobs[i] for i in todo}, record, bar, asked, out)
+                _run_pooled(cfg.workers, {i: jobs[i] for i in todo}, record, bar, asked)
             else:
                 for i in todo:
-                    record(i, run_route(jobs[i]))
-                    bar.update()
                     if asked():
                         break
+                    record(i, run_route(jobs[i]))
+                    bar.update()
+    except KeyboardInterrupt:  # a second signal: stopped at once, the finished episodes kept all the same
+        raise Interrupted(f"stopped at once after {len(done)} of {len(jobs)} episodes; {resume_hint}") from None
+    except WorkerDied as err:
+        raise WorkerDied(f"{err}; {resume_hint.replace('holds them', 'holds the finished episodes')}") from None
     finally:
         if log is not None:
             log.close()
     if len(done) < len(jobs):
-        kept = f"{out / PARTIAL} holds them: continue with --resume {out}" if out is not None else \
-            "nothing was written (no --out)"
         raise Interrupted(f"stopped by {stop.name if stop else 'request'} after {len(done)} of {len(jobs)} "
-                          f"episodes; {kept}")
+                          f"episodes; {resume_hint}")
     rows = [r for i in range(len(jobs)) for r in done[i]]
     summary = summarise(rows)
-    summary.update({"benchmark": cfg.benchmark, "policy": label or cfg.policy, "episodes": cfg.episodes,
+    summary.update({"benchmark": cfg.benchmark, "policy": label, "episodes": cfg.episodes,
                     "n_vehicles": env["n_vehicles"], "wall_s": prior_s + time.perf_counter() - t0,
                     "channel": channel, "ensemble": _ensemble_of(policy_factory), "traffic": cfg.traffic or None})
     print_table(summary)
@@ -403,25 +440,24 @@ def evaluate(cfg: EvalConfig, out: Path | None = None, policy: str | None = None
     """``d2p-rl evaluate``: flags override the config's fields of the same name; ``checkpoint`` drives the
     vehicles with a trained planner instead of a scripted policy; ``resume`` is the folder of an interrupted
     evaluation to finish (its config.yaml, which the CLI loads, and its policy or checkpoint). SIGINT / SIGTERM
-    stop the run after the episodes under way, keeping every finished one in ``--out``."""
+    stop the run after the episodes under way, keeping every finished one in ``--out``; a second signal at once."""
     if policy is not None and checkpoint is not None:
         raise ConfigError(f"--policy {policy} and --checkpoint {checkpoint}: give one (a scripted policy or a "
                           "planner checkpoint drives the vehicles)")
-    label = f"checkpoint {checkpoint}" if checkpoint is not None else None
     if resume is not None:
         if out is not None and Path(out).resolve() != Path(resume).resolve():
             raise ConfigError(f"--resume {resume} continues the evaluation in that folder; --out {out} names another")
         out = Path(resume)
         if checkpoint is None and policy is None and (out / PARTIAL).is_file():
-            recorded = read_partial(out / PARTIAL)[0]  # the recorded planner drives on, under its label
-            checkpoint, label = recorded.get("checkpoint"), recorded.get("policy")
+            checkpoint = read_partial(out / PARTIAL)[0].get("checkpoint")  # the recorded planner drives on
     updates = {k: v for k, v in {"policy": policy, "benchmark": benchmark, "episodes": episodes,
                                  "workers": workers}.items() if v is not None}
     if updates:
         cfg = merge_config(EvalConfig, {**asdict(cfg), **updates}, origin="evaluate flags")
     with StopRequest() as stop:
         if checkpoint is not None:
-            return evaluate_checkpoint(cfg, checkpoint, out, label=label, resume=resume is not None, stop=stop)
+            return evaluate_checkpoint(cfg, checkpoint, out, label=f"checkpoint {checkpoint}",
+                                       resume=resume is not None, stop=stop)
         return evaluate_policy(cfg, POLICIES[cfg.policy], out, resume=resume is not None, stop=stop)
 
 

@@ -121,19 +121,27 @@ def test_traffic_drives_the_others_and_scores_vehicle_0_only(tmp_path):
         merge_config(EvalConfig, {"traffic": "teleport"})
 
 
-def _stop_after(monkeypatch, n: int, signum: int = signal.SIGTERM) -> list[int]:
-    """Patch the serial route runner to signal this process after its ``n``-th episode; returns the call log."""
+def _stop_after(monkeypatch, n: int, signals: int = 1) -> list[int]:
+    """Patch the serial route runner to send this process ``signals`` SIGTERMs after its ``n``-th episode;
+    returns the call log."""
     real, calls = ev.run_route, []
 
     def run(job):
         rows = real(job)
         calls.append(job["seed"])
         if len(calls) == n:
-            os.kill(os.getpid(), signum)
+            for _ in range(signals):
+                os.kill(os.getpid(), signal.SIGTERM)
         return rows
 
     monkeypatch.setattr(ev, "run_route", run)
     return calls
+
+
+def _count(monkeypatch) -> list[int]:
+    """Undo earlier patches and log the episodes the serial runner plays, without signals."""
+    monkeypatch.undo()
+    return _stop_after(monkeypatch, n=-1)
 
 
 def _same_summary(a: Path, b: Path) -> None:
@@ -156,7 +164,7 @@ def test_a_stopped_evaluation_resumes_to_the_uninterrupted_result(tmp_path, monk
     with open(run / ev.PARTIAL, "a") as f:
         f.write('{"job": 3, "rows": [{"scen')  # killed while writing an episode: that one runs again
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler was given back
-    calls.clear()
+    calls = _count(monkeypatch)
     assert main(["evaluate", "--resume", str(run)]) == 0  # its own config.yaml and policy
     assert len(calls) == 2  # only the episodes that had not finished
     _same_summary(ref, run)
@@ -171,7 +179,7 @@ def test_resume_refuses_another_evaluation_naming_what_differs(tmp_path, monkeyp
     assert main(["evaluate", "--resume", str(run), "--episodes", "3"]) == 2
     assert "episodes: 1 -> 3" in capsys.readouterr().err
     assert main(["evaluate", "--resume", str(run), "--policy", "idle"]) == 2
-    assert "policy: 'expert' -> 'idle'" in capsys.readouterr().err
+    assert "it evaluated 'expert', not 'idle'" in capsys.readouterr().err
     assert main(["evaluate", "--resume", str(run), "--out", str(tmp_path / "other")]) == 2
     assert "names another" in capsys.readouterr().err
     cfg = merge_config(EvalConfig, json.loads(json.dumps(run_config(run))))
@@ -185,6 +193,20 @@ def test_resume_refuses_another_evaluation_naming_what_differs(tmp_path, monkeyp
     assert main(["evaluate", "--resume", str(run)]) == 2
     assert "finished (summary.json); nothing to resume" in capsys.readouterr().err
     assert main(["evaluate", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "no routes.jsonl there" in capsys.readouterr().err
+
+
+def test_a_second_signal_stops_at_once_and_the_run_still_resumes(tmp_path, monkeypatch, capsys):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    assert main(["evaluate", "--config", "smoke", "--episodes", "2", "--out", str(ref)]) == 0
+    calls = _stop_after(monkeypatch, 1, signals=2)
+    assert main(["evaluate", "--config", "smoke", "--episodes", "2", "--out", str(run)]) == 130
+    err = capsys.readouterr().err
+    assert "stopped at once after 0 of 4 episodes" in err  # the episode that was ending is lost, nothing else
+    assert f"continue with d2p-rl evaluate --resume {run}" in err
+    calls = _count(monkeypatch)
+    assert main(["evaluate", "--resume", str(run)]) == 0 and len(calls) == 4
+    _same_summary(ref, run)
 
 
 def _live_members(pgid: int) -> list[int]:
@@ -216,7 +238,7 @@ def test_sigterm_to_the_process_group_stops_a_pooled_evaluation_that_resumes(tmp
     os.killpg(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert "continue with --resume" in err and "Traceback" not in err
+    assert "continue with d2p-rl evaluate --resume" in err and "Traceback" not in err
     deadline = time.monotonic() + 10
     while _live_members(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -236,17 +258,20 @@ def test_a_checkpoints_evaluation_resumes_with_its_planner_and_refuses_another_f
         mcfg = load_planner_config("tiny", overrides=[f"seed={seed}"])
         save_checkpoint(path, {"model": build_planner(mcfg).state_dict(), "model_config": to_dict(mcfg)})
 
-    ckpt, ref, run = tmp_path / "planner.pt", tmp_path / "ref", tmp_path / "run"
+    monkeypatch.chdir(tmp_path)  # the checkpoint spelt relative to where the evaluation started
+    ckpt, ref, run = Path("planner.pt"), tmp_path / "ref", tmp_path / "run"
     write(ckpt, 0)
     assert main(["evaluate", "--config", "smoke", "--checkpoint", str(ckpt), "--out", str(ref)]) == 0
     calls = _stop_after(monkeypatch, 1)
     assert main(["evaluate", "--config", "smoke", "--checkpoint", str(ckpt), "--out", str(run)]) == 130
-    write(ckpt, 1)  # the same path, another planner: its rows would not be this evaluation's
+    monkeypatch.chdir(tmp_path / "run")  # resumed from elsewhere: the recorded absolute path, the label as spelt
+    write(tmp_path / ckpt, 1)  # the same path, another planner: its rows would not be this evaluation's
     capsys.readouterr()
     assert main(["evaluate", "--resume", str(run)]) == 2
     assert "another file's contents" in capsys.readouterr().err
-    write(ckpt, 0)
-    calls.clear()
+    write(tmp_path / ckpt, 0)
+    calls = _count(monkeypatch)
+    monkeypatch.chdir(tmp_path / "run")
     assert main(["evaluate", "--resume", str(run)]) == 0  # the recorded checkpoint drives, under its label
     assert len(calls) == 1
     _same_summary(ref, run)
@@ -265,7 +290,7 @@ class DiesOnVruEmerging:
 
 def test_a_dead_worker_fails_the_evaluation_instead_of_hanging_it(tmp_path):
     cfg = merge_config(EvalConfig, {"benchmark": "smoke", "workers": 2})
-    with pytest.raises(RuntimeError, match="worker process died.*continue with --resume"):
+    with pytest.raises(ev.WorkerDied, match="worker process died.*continue with d2p-rl evaluate --resume"):
         evaluate_policy(cfg, DiesOnVruEmerging, tmp_path / "out")
     assert not (tmp_path / "out" / "summary.json").exists()
     assert json.loads((tmp_path / "out" / ev.PARTIAL).read_text().splitlines()[0])["header"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import json
+import os
 import warnings
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
@@ -159,6 +160,14 @@ def check_out_dir(out: Path | str | None, flag: str = "--out") -> None:
     otherwise fail only when it writes its results."""
     if out is not None and Path(out).exists() and not Path(out).is_dir():
         raise ConfigError(f"{flag} {out} is a file, not a folder; choose another {flag}")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary sibling, then rename it over ``path``: a kill leaves the old file or the new
+    one, never half of it (the text-file twin of ``checkpoint.save_checkpoint``)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

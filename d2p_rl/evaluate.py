@@ -25,9 +25,9 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
-import os
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -50,6 +50,7 @@ from d2p_rl.config import (
     run_config,
     to_dict,
     to_yaml,
+    write_text_atomic,
 )
 from d2p_rl.envs.config import ChannelConfig, EnvConfig
 from d2p_rl.envs.core import COUNT_KEYS
@@ -193,32 +194,30 @@ def _run_pooled(workers: int, jobs: dict[int, dict], record: Callable[[int, list
     worker that dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its episode
     unanswered (``multiprocessing.Pool`` waits for it forever): after a stop request that is the stop, otherwise
     :class:`WorkerDied`. Any other exception (a second signal) ends the workers at once."""
-    queue = list(jobs.items())
+    queue = deque(jobs.items())
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
         try:
             pending: dict = {}
             while queue or pending:
                 while queue and len(pending) < workers and not asked():
-                    i, job = queue.pop(0)
+                    i, job = queue.popleft()
                     pending[pool.submit(run_route, job)] = i
                 if not pending:
                     break
                 finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)  # short: polls for a stop
-                broken = None
-                for future in finished:
+                for future in finished:  # the finished rows first, then a failure
                     i = pending.pop(future)
                     if future.exception() is None:
                         record(i, future.result())
                         bar.update()
-                    else:
-                        broken = future.exception()
-                if broken is not None:
-                    if isinstance(broken, BrokenProcessPool) and asked():
+                failed = next((f.exception() for f in finished if f.exception() is not None), None)
+                if isinstance(failed, BrokenProcessPool):
+                    if asked():
                         return
-                    if isinstance(broken, BrokenProcessPool):
-                        raise WorkerDied("an evaluation worker process died (killed by a signal or out of "
-                                         "memory)") from broken
-                    raise broken  # run_route reports a route's own errors as rows: this is the pool's
+                    raise WorkerDied("an evaluation worker process died (killed by a signal or out of memory)") \
+                        from failed
+                if failed is not None:
+                    raise failed  # run_route reports a route's own errors as rows: this is the pool's
         except BaseException:
             _stop_workers(pool)
             raise
@@ -374,18 +373,18 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
             label = header["policy"] = recorded["policy"]  # e.g. the checkpoint as first spelt
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.yaml").write_text(to_yaml(cfg))
-        tmp = out / f".{PARTIAL}.tmp"  # the header and what finished (a torn last line dropped), swapped in whole
-        with open(tmp, "w") as f:
-            f.write(json.dumps({"header": header}) + "\n")
-            for i, r in sorted(done.items()):
-                f.write(json.dumps({"job": i, "rows": r, "wall_s": prior_s}) + "\n")
-        os.replace(tmp, out / PARTIAL)
+        lines = [{"header": header}, *({"job": i, "rows": r, "wall_s": prior_s} for i, r in sorted(done.items()))]
+        write_text_atomic(out / PARTIAL, "".join(json.dumps(x) + "\n" for x in lines))  # a torn last line dropped
         log = open(out / PARTIAL, "a")  # noqa: SIM115 (closed below, also when stopped)
     elif resume:
         raise ConfigError("--resume needs the evaluation's folder")
     todo = [i for i in range(len(jobs)) if i not in done]
-    resume_hint = f"{out / PARTIAL} holds them: continue with d2p-rl evaluate --resume {out}" if out is not None \
-        else "nothing was written (no --out)"
+
+    def kept(what: str) -> str:
+        """Where ``what`` (the finished episodes) is kept, and how to go on."""
+        return f"{out / PARTIAL} holds {what}: continue with d2p-rl evaluate --resume {out}" if out is not None \
+            else "nothing was written (no --out)"
+
     t0 = time.perf_counter()
 
     def record(i: int, r: list[dict]) -> None:
@@ -408,15 +407,15 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
                     record(i, run_route(jobs[i]))
                     bar.update()
     except KeyboardInterrupt:  # a second signal: stopped at once, the finished episodes kept all the same
-        raise Interrupted(f"stopped at once after {len(done)} of {len(jobs)} episodes; {resume_hint}") from None
+        raise Interrupted(f"stopped at once after {len(done)} of {len(jobs)} episodes; {kept('them')}") from None
     except WorkerDied as err:
-        raise WorkerDied(f"{err}; {resume_hint.replace('holds them', 'holds the finished episodes')}") from None
+        raise WorkerDied(f"{err}; {kept('the finished episodes')}") from None
     finally:
         if log is not None:
             log.close()
     if len(done) < len(jobs):
         raise Interrupted(f"stopped by {stop.name if stop else 'request'} after {len(done)} of {len(jobs)} "
-                          f"episodes; {resume_hint}")
+                          f"episodes; {kept('them')}")
     rows = [r for i in range(len(jobs)) for r in done[i]]
     summary = summarise(rows)
     summary.update({"benchmark": cfg.benchmark, "policy": label, "episodes": cfg.episodes,

@@ -36,7 +36,16 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from d2p_rl import spaces as S
-from d2p_rl.config import ConfigError, check_choice, check_out_dir, check_range, config_changes, to_dict, to_yaml
+from d2p_rl.config import (
+    ConfigError,
+    check_choice,
+    check_out_dir,
+    check_range,
+    config_changes,
+    to_dict,
+    to_yaml,
+    write_text_atomic,
+)
 from d2p_rl.envs.config import LATENCY_STEP_MS, ChannelConfig, EnvConfig
 from d2p_rl.envs.controller import FOLLOWER_VERSION
 from d2p_rl.envs.core import WAYPOINT_LIMIT, V2XParallelEnv
@@ -598,9 +607,7 @@ def _stats(episodes: list[dict]) -> dict:
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1))
 
 
 def _write_metrics(path: Path, episodes: list[dict]) -> None:
@@ -614,9 +621,7 @@ def _write_metrics(path: Path, episodes: list[dict]) -> None:
             e["index"], e["scenario"], ch["latency_ms"], f"{ch['packet_loss']:.4f}", f"{ch['pose_noise']:.4f}",
             e["steps"], e["frames"], f"{np.mean([r['ds'] for r in e['routes']]):.2f}",
             sum(r["status"] == "crashed" for r in e["routes"]), f"{e['seconds']:.3f}", e["bytes"])))
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("\n".join(rows) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(rows) + "\n")
 
 
 def _check_resumable(manifest: dict, cfg: CollectConfig, root: Path) -> None:

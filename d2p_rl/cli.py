@@ -48,7 +48,8 @@ COMMANDS: dict[str, Command] = {
     "collect": Command("roll out the expert and write an imitation dataset (memory-mapped TensorDict)",
                        "d2p_rl.imitation.collect:CollectConfig", "d2p_rl.imitation.collect:collect", "collect",
                        flags={"--resume": {"action": "store_true",
-                                           "help": "continue an interrupted collection in --out"}}),
+                                           "help": "continue an interrupted collection in --out (its "
+                                           "config.yaml unless --config; overrides on top)"}}),
     "imitate": Command("train the planner by L1 imitation (collects its dataset first unless --data)",
                        "d2p_rl.imitation.train:ImitateConfig", "d2p_rl.imitation.train:imitate", "imitate",
                        flags={"--data": {"default": None, "help": "an existing dataset folder"},
@@ -137,7 +138,9 @@ def run_command(name: str, config: str | None = None, overrides: Sequence[str] =
                 out: Path | None = None, **flags: Any):
     """Load ``name``'s config and call its runner; what the CLI and tests both use."""
     cmd = COMMANDS[name]
-    cfg = load_config(_resolve(cmd.schema), cmd.config_dir, config_source(config, flags.get("resume")), overrides)
+    resume = flags.get("resume")
+    run = out if resume is True else resume  # collect's --resume continues the dataset in --out
+    cfg = load_config(_resolve(cmd.schema), cmd.config_dir, config_source(config, run), overrides)
     return _resolve(cmd.runner)(cfg, out=out, **flags)
 
 

@@ -24,13 +24,9 @@ import csv
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -58,7 +54,7 @@ from d2p_rl.envs.policies import POLICIES, MixedPolicy
 from d2p_rl.envs.scenarios import SCENARIOS
 from d2p_rl.envs.scoring import STATUS, aggregate
 from d2p_rl.imitation.ensemble import EnsembleConfig
-from d2p_rl.runtime import worker_init
+from d2p_rl.runtime import WorkerDied, run_pooled
 from d2p_rl.signals import Interrupted, StopRequest
 
 STATUS_NAMES = {v: k for k, v in STATUS.items()}
@@ -174,57 +170,6 @@ def run_route(job: dict) -> list[dict]:
         return [{**base, "vehicle": "", "ds": math.nan, "rc": math.nan, "is": math.nan, "status": "failed",
                  "distance_m": 0.0, "time_s": 0.0, "mean_speed": 0.0, **dict.fromkeys(COUNT_KEYS, 0), "comm_rate": 0.0,
                  "error": f"{type(err).__name__}: {err} | {traceback.format_exc(limit=3)!r}"}]
-
-
-def _stop_workers(pool: ProcessPoolExecutor) -> None:
-    """End a pool's worker processes now (what ``multiprocessing.Pool.terminate`` does): an error or a second
-    signal must not wait for the episodes under way. ``terminate_workers`` is public from Python 3.14."""
-    if hasattr(pool, "terminate_workers"):
-        pool.terminate_workers()
-        return
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        if process.is_alive():
-            process.terminate()
-
-
-def _run_pooled(workers: int, jobs: dict[int, dict], record: Callable[[int, list[dict]], None], bar: tqdm,
-                asked: Callable[[], bool]) -> None:
-    """Run ``jobs`` (by index) in ``workers`` spawned processes, one episode in flight per worker, recording each
-    as it finishes. Once ``asked()`` turns true no episode starts and those under way finish and are recorded. A
-    worker that dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its episode
-    unanswered (``multiprocessing.Pool`` waits for it forever): after a stop request that is the stop, otherwise
-    :class:`WorkerDied`. Any other exception (a second signal) ends the workers at once."""
-    queue = deque(jobs.items())
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
-        try:
-            pending: dict = {}
-            while queue or pending:
-                while queue and len(pending) < workers and not asked():
-                    i, job = queue.popleft()
-                    pending[pool.submit(run_route, job)] = i
-                if not pending:
-                    break
-                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)  # short: polls for a stop
-                for future in finished:  # the finished rows first, then a failure
-                    i = pending.pop(future)
-                    if future.exception() is None:
-                        record(i, future.result())
-                        bar.update()
-                failed = next((f.exception() for f in finished if f.exception() is not None), None)
-                if isinstance(failed, BrokenProcessPool):
-                    if asked():
-                        return
-                    raise WorkerDied("an evaluation worker process died (killed by a signal or out of memory)") \
-                        from failed
-                if failed is not None:
-                    raise failed  # run_route reports a route's own errors as rows: this is the pool's
-        except BaseException:
-            _stop_workers(pool)
-            raise
-
-
-class WorkerDied(RuntimeError):
-    """An evaluation worker process ended without answering (killed): the pool cannot finish the benchmark."""
 
 
 PARTIAL = "routes.jsonl"  # an unfinished evaluation: a header line, then one line per finished episode
@@ -346,14 +291,15 @@ def _ensemble_of(policy_factory: PolicyFactory) -> dict | None:
 
 def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | None = None,
                     label: str | None = None, resume: bool = False, stop: StopRequest | None = None,
-                    source: dict[str, str] | None = None) -> dict:
+                    source: dict[str, str] | None = None, resume_hint: str | None = None) -> dict:
     """Run the benchmark with any policy factory; write ``summary.json`` and ``routes.csv`` to ``out``.
 
     With ``out`` the finished episodes go to ``out/routes.jsonl`` as they end (removed once the summary is
     written); ``resume`` continues from it (:func:`_resume_state` checks that it is the same evaluation; the
     summary keeps the recorded policy label). ``stop`` (installed by the caller) ends the run when a signal asks:
     no episode starts after it, those under way finish and are kept; ``source`` identifies the policy in that
-    file beyond ``label`` (a checkpoint's ``sha256``)."""
+    file beyond ``label`` (a checkpoint's ``sha256``); ``resume_hint`` is how the stopped run goes on (by default
+    ``d2p-rl evaluate --resume OUT``; ``imitate`` names its own run)."""
     check_out_dir(out)
     bench = load_benchmark(cfg.benchmark)
     env, channel = resolve_env(cfg, bench)
@@ -382,7 +328,8 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
 
     def kept(what: str) -> str:
         """Where ``what`` (the finished episodes) is kept, and how to go on."""
-        return f"{out / PARTIAL} holds {what}: continue with d2p-rl evaluate --resume {out}" if out is not None \
+        hint = resume_hint or f"d2p-rl evaluate --resume {out}"
+        return f"{out / PARTIAL} holds {what}: continue with {hint}" if out is not None \
             else "nothing was written (no --out)"
 
     t0 = time.perf_counter()
@@ -392,6 +339,7 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
         if log is not None:
             log.write(json.dumps({"job": i, "rows": r, "wall_s": prior_s + time.perf_counter() - t0}) + "\n")
             log.flush()
+        bar.update()
 
     def asked() -> bool:
         return stop is not None and stop.pending
@@ -399,13 +347,13 @@ def evaluate_policy(cfg: EvalConfig, policy_factory: PolicyFactory, out: Path | 
     try:
         with tqdm(total=len(jobs), initial=len(done), desc=f"evaluate {label}", unit="route") as bar:
             if cfg.workers > 1 and todo:
-                _run_pooled(cfg.workers, {i: jobs[i] for i in todo}, record, bar, asked)
+                run_pooled(run_route, {i: jobs[i] for i in todo}, cfg.workers, record, asked,
+                           what="an evaluation worker")
             else:
                 for i in todo:
                     if asked():
                         break
                     record(i, run_route(jobs[i]))
-                    bar.update()
     except KeyboardInterrupt:  # a second signal: stopped at once, the finished episodes kept all the same
         raise Interrupted(f"stopped at once after {len(done)} of {len(jobs)} episodes; {kept('them')}") from None
     except WorkerDied as err:
@@ -470,7 +418,8 @@ def file_sha256(path: Path | str) -> str:
 
 
 def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | None = None,
-                        label: str | None = None, resume: bool = False, stop: StopRequest | None = None) -> dict:
+                        label: str | None = None, resume: bool = False, stop: StopRequest | None = None,
+                        resume_hint: str | None = None) -> dict:
     """Run the benchmark with a trained planner driving every vehicle, its plans fused as ``cfg.ensemble`` says."""
     from d2p_rl.imitation.policy import CheckpointPolicyFactory, drawn_for
 
@@ -478,4 +427,5 @@ def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | Non
     cfg = replace(cfg, env=drawn_for(cfg.env, factory.observation, f"evaluate: {checkpoint}"))
     source = ({"checkpoint": str(Path(checkpoint).resolve()), "sha256": file_sha256(checkpoint)}
               if out is not None else None)
-    return evaluate_policy(cfg, factory, out, label=label, resume=resume, stop=stop, source=source)
+    return evaluate_policy(cfg, factory, out, label=label, resume=resume, stop=stop, source=source,
+                           resume_hint=resume_hint)

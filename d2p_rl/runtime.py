@@ -17,7 +17,9 @@ steps' activations out to fresh mappings (the pad alone: 328 samples/s before th
 ``MALLOC_TOP_PAD_`` / ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES`` are
 respected. Elsewhere than glibc (macOS, musl, Windows) nothing is done.
 
-:func:`worker_init` also sets up the worker processes the CLI spawns (threads, and SIGINT left to the parent).
+:func:`worker_init` also sets up the worker processes the CLI spawns (threads, and SIGINT left to the parent), and
+:func:`run_pooled` runs independent episodes (``evaluate``'s, ``collect``'s) in them so that a stop request or a
+killed worker ends the run with what it finished instead of hanging it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,11 @@ import ctypes.util
 import multiprocessing as mp
 import os
 import signal
+from collections import deque
+from collections.abc import Callable, Mapping
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
 
 from d2p_rl.config import ConfigError
 
@@ -99,3 +106,57 @@ def worker_init(threads: int = 1) -> None:
         torch.set_num_threads(threads)
     if mp.parent_process() is not None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class WorkerDied(RuntimeError):
+    """A pool's worker process ended without answering (killed by a signal or the OOM killer): the pool cannot
+    finish its jobs."""
+
+
+def stop_workers(pool: ProcessPoolExecutor) -> None:
+    """End a pool's worker processes now (what ``multiprocessing.Pool.terminate`` does): an error or a second
+    signal must not wait for the jobs under way. ``terminate_workers`` is public from Python 3.14."""
+    if hasattr(pool, "terminate_workers"):
+        pool.terminate_workers()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
+
+
+def run_pooled(fn: Callable[[Any], Any], jobs: Mapping[int, Any], workers: int,
+               record: Callable[[int, Any], None], asked: Callable[[], bool], what: str = "worker") -> None:
+    """``fn(job)`` for each of ``jobs`` (by index) in ``workers`` spawned processes (:func:`worker_init`), one job
+    in flight per worker, ``record(index, result)`` as each finishes. Once ``asked()`` turns true no job starts
+    and those under way finish and are recorded.
+
+    A worker that dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its job
+    unanswered (``multiprocessing.Pool`` waits for it forever, CPython issue 22393): after a stop request that
+    is the stop (return), otherwise :class:`WorkerDied` naming ``what`` ("an evaluation worker"). An exception
+    of ``fn`` or of ``record``, or a second signal (``KeyboardInterrupt``), ends the workers at once and is
+    raised."""
+    queue = deque(jobs.items())
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
+        try:
+            pending: dict = {}
+            while queue or pending:
+                while queue and len(pending) < workers and not asked():
+                    i, job = queue.popleft()
+                    pending[pool.submit(fn, job)] = i
+                if not pending:
+                    break
+                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)  # short: polls for a stop
+                for future in finished:  # the finished results first, then a failure
+                    i = pending.pop(future)
+                    if future.exception() is None:
+                        record(i, future.result())
+                failed = next((f.exception() for f in finished if f.exception() is not None), None)
+                if isinstance(failed, BrokenProcessPool):
+                    if asked():
+                        return
+                    raise WorkerDied(f"{what} process died (killed by a signal or out of memory)") from failed
+                if failed is not None:
+                    raise failed
+        except BaseException:
+            stop_workers(pool)
+            raise

@@ -64,6 +64,7 @@ from d2p_rl.imitation.losses import router_stats
 from d2p_rl.imitation.policy import drawn_for, observation_settings, planner_from_checkpoint
 from d2p_rl.imitation.train import MetricsLog
 from d2p_rl.model.planner import Planner
+from d2p_rl.runtime import WorkerDied
 from d2p_rl.signals import Interrupted, StopRequest
 
 REQUIRED_METRICS = (
@@ -104,6 +105,11 @@ def env_factories(cfg: FinetuneConfig, planner: Planner, model_config: dict, rou
                        (cfg.train_seed_start, cfg.train_seed_end), cfg.seed, worker=w, round=round_, threads=threads,
                        noise_hold=hold)
             for w in range(cfg.workers)]
+
+
+def killed_workers(collector: Collector | MultiSyncCollector) -> list[int]:
+    """The exit codes of the collector's worker processes that a signal ended (negative; none in-process)."""
+    return [p.exitcode for p in getattr(collector, "procs", []) if p.exitcode is not None and p.exitcode < 0]
 
 
 def build_collector(cfg: FinetuneConfig, factories: list[EnvFactory], policy) -> Collector | MultiSyncCollector:
@@ -344,7 +350,14 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         """Closed-loop DS of the current planner (written as last.pt first); keeps best.pt. Returns eval/ metrics."""
         nonlocal best_ds
         save_checkpoint(out / "last.pt", payload())
-        res = closed_loop_eval(cfg, out / "last.pt", eval_dir / f"iter_{tag:04d}")
+        try:
+            res = closed_loop_eval(cfg, out / "last.pt", eval_dir / f"iter_{tag:04d}")
+        except WorkerDied:  # a group-wide SIGTERM reached the evaluation's workers: the stop it asked for
+            if not stop.pending:
+                raise
+            raise Interrupted(f"stopped by {stop.name} in the evaluation of iteration {tag} (its workers were "
+                              f"killed); {out / 'last.pt'} holds iteration {tag}, not evaluated: continue the run "
+                              "with --resume") from None
         if res["ds"] > best_ds:
             best_ds = res["ds"]
             save_checkpoint(out / "best.pt", {**payload(), "best_ds": best_ds})
@@ -377,7 +390,20 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         budget_s = cfg.max_minutes * 60.0
         bar = tqdm(total=cfg.total_frames or None, initial=frames, desc=f"finetune {cfg.algo}", unit="frame")
         t_collect = time.perf_counter()
-        for batch in collector:
+        batches = iter(collector)
+        while True:
+            try:
+                batch = next(batches)
+            except StopIteration:
+                break
+            except RuntimeError as err:  # torchrl's word for a worker that died (a group-wide SIGTERM, the OOM killer)
+                if not (stop.pending or killed_workers(collector)):
+                    raise
+                halt_if_asked()  # the stop the signal asked for, at the last iteration's boundary
+                save_checkpoint(out / "last.pt", payload())
+                raise WorkerDied(f"a collector worker process died (exit codes {killed_workers(collector)}: killed "
+                                 f"by a signal or out of memory); {out / 'last.pt'} holds iteration {iteration}: "
+                                 "continue the run with --resume") from err
             collect_s = time.perf_counter() - t_collect
             iteration += 1
             n_frames = batch.numel()

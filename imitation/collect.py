@@ -17,15 +17,14 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import json
-import multiprocessing as mp
 import os
 import platform
 import shutil
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable
 from dataclasses import astuple, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +69,8 @@ from d2p_rl.imitation.dataset import (
     load_manifest,
 )
 from d2p_rl.imitation.ensemble import EnsembleConfig
-from d2p_rl.runtime import worker_init
+from d2p_rl.runtime import WorkerDied, run_pooled
+from d2p_rl.signals import Interrupted, StopRequest
 
 MAX_LATENCY_MS = ChannelConfig().max_latency_ms
 LABELS = ("plan", "future")
@@ -641,34 +641,38 @@ def _collect_episode(cfg: CollectConfig, root: Path, index: int) -> dict:
     return write_episode(root, rollout_episode(cfg, index))
 
 
-def _collected(cfg: CollectConfig, root: Path, todo: list[int]) -> Iterator[dict]:
-    """The metadata of episodes ``todo`` as each is written: here in order, or by ``cfg.workers`` spawned
-    processes in completion order. Stopping early (Ctrl-C) cancels the episodes not started; each written
-    episode is complete (atomic rename), a killed one is a temporary directory that ``--resume`` redoes."""
+def _collect_todo(cfg: CollectConfig, root: Path, todo: list[int], record: Callable[[int, dict], None],
+                  asked: Callable[[], bool]) -> None:
+    """Collect episodes ``todo``, ``record(index, metadata)`` as each is written: here in order, or by
+    ``cfg.workers`` spawned processes in completion order (:func:`~d2p_rl.runtime.run_pooled`). Once ``asked()``
+    turns true no episode starts and those under way finish. Each written episode is complete (atomic rename); one
+    whose worker was killed is a temporary directory that ``--resume`` redoes."""
     if cfg.workers == 1 or len(todo) <= 1:
         for i in todo:
-            yield _collect_episode(cfg, root, i)
+            if asked():
+                return
+            record(i, _collect_episode(cfg, root, i))
         return
-    pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=mp.get_context("spawn"),
-                               initializer=worker_init)  # one env (and DAgger planner) per core
-    try:
-        futures = [pool.submit(_collect_episode, cfg, root, i) for i in todo]
-        for future in as_completed(futures):
-            yield future.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    run_pooled(partial(_collect_episode, cfg, root), {i: i for i in todo}, min(cfg.workers, len(todo)), record,
+               asked, what="a collection worker")  # one env (and DAgger planner) per core
 
 
 def _default_out() -> Path:
     return Path("runs/collect") / time.strftime("%Y%m%d-%H%M%S")
 
 
-def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -> dict:
+def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False, resume_hint: str | None = None) -> dict:
     """Collect episodes ``0 .. cfg.episodes-1`` into ``out`` (default ``runs/collect/<timestamp>``).
 
     With ``resume`` an existing dataset in ``out`` is continued: episodes already on disk are kept,
     leftover temporary directories are removed and the missing episodes are collected. Without it,
     ``out`` must not hold a dataset yet. Prints and returns throughput (samples/s) and bytes per sample.
+
+    SIGINT / SIGTERM (a scheduler's pre-emption, to the process alone or to its group) stop the collection
+    without losing a finished episode: none starts after the signal, those under way finish (or die with their
+    workers), the manifest is written and :class:`~d2p_rl.signals.Interrupted` says how to continue (``resume_hint``,
+    e.g. the ``imitate`` run that collects; by default ``d2p-rl collect --resume --out DIR``). A second signal
+    stops at once.
     """
     if resume and out is None:  # an empty or missing --out starts fresh (scripts may always pass --resume)
         raise ConfigError("--resume continues the collection in --out: give --out (the default folder is a new one)")
@@ -714,13 +718,25 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False) -
     todo = [i for i in range(cfg.episodes) if i not in episodes]
     t0 = time.perf_counter()
     new_samples = 0
-    with tqdm(total=len(todo), desc="collect", unit="ep") as bar:
-        for meta in _collected(cfg, root, todo):
+    kept = f"{root} holds them: continue with {resume_hint or f'd2p-rl collect --resume --out {root}'}"
+    with tqdm(total=len(todo), desc="collect", unit="ep") as bar, StopRequest() as stop:
+
+        def record(_: int, meta: dict) -> None:
+            nonlocal new_samples
             episodes[meta["index"]] = meta
             save()
             new_samples += meta["frames"]
             bar.set_postfix(samples=new_samples, samples_s=f"{new_samples / (time.perf_counter() - t0):.0f}")
             bar.update()
+
+        try:
+            _collect_todo(cfg, root, todo, record, lambda: stop.pending)
+        except KeyboardInterrupt:  # a second signal: stopped at once, the written episodes kept all the same
+            raise Interrupted(f"stopped at once after {len(episodes)} of {cfg.episodes} episodes; {kept}") from None
+        except WorkerDied as err:
+            raise WorkerDied(f"{err}; {len(episodes)} of {cfg.episodes} episodes are written and {kept}") from None
+        if len(episodes) < cfg.episodes:
+            raise Interrupted(f"stopped by {stop.name} after {len(episodes)} of {cfg.episodes} episodes; {kept}")
     elapsed = time.perf_counter() - t0
     stats = save()
     summary = {

@@ -802,6 +802,11 @@ def _default_out() -> Path:
     return Path("runs/imitate") / datetime.now().strftime("%Y%m%d-%H%M%S")
 
 
+def _resume_hint(run: Path) -> str:
+    """How to continue the run in ``run`` after a stop in one of its collections or its closing evaluation."""
+    return f"d2p-rl imitate --resume {run}"
+
+
 def _ensure_data(cfg: ImitateConfig, out: Path, main: bool) -> Path:
     """The main dataset: ``cfg.data_dir``, or ``RUN/data`` collected (or its collection continued) here."""
     if cfg.data_dir:
@@ -811,7 +816,7 @@ def _ensure_data(cfg: ImitateConfig, out: Path, main: bool) -> Path:
         from d2p_rl.imitation.collect import CollectConfig, collect
 
         collect(load_config(CollectConfig, "collect", cfg.data, cfg.data_overrides), out=root,
-                resume=(root / "manifest.json").is_file())
+                resume=(root / "manifest.json").is_file(), resume_hint=_resume_hint(out))
     if dist.is_initialized():
         dist.barrier()
     return root
@@ -993,7 +998,7 @@ def _dagger_data(cfg: ImitateConfig, out: Path, r: int, driver: Path, main: bool
             f"driver={driver}", f"driver_mix={cfg.dagger.mix}", "labels=plan", "perturb.prob=0.0",
             f"driver_rsu_dropout={cfg.dagger.rsu_dropout}",
             *(f"driver_ensemble.{k}={v}" for k, v in asdict(cfg.dagger.ensemble).items())])
-        collect(ccfg, out=root, resume=(root / "manifest.json").is_file())
+        collect(ccfg, out=root, resume=(root / "manifest.json").is_file(), resume_hint=_resume_hint(out))
     if dist.is_initialized():
         dist.barrier()
     return root
@@ -1200,6 +1205,12 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                 save("last.pt")
         if _any_rank(stop.pending, device):  # a signal during the last validation: last.pt is written, stop here
             halt()
+        if ddp.main and not last_val and step == start_step > 0:
+            # resumed with no step left (stopped in its closing report or evaluation): validate the final weights
+            # again (the numbers of the validation that ended the training) for the summary and the report
+            with ema.applied() if ema is not None else nullcontext():
+                last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
+                                                   scale, step, None, ddp, critical_threshold)
     finally:
         stop.restore()
         bar.close()
@@ -1216,21 +1227,22 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
         if final and (out / "best.pt").is_file():
             summary["specialisation"] = specialisation_report(out, last_val, n_experts)
         if final and cfg.eval_benchmark and (out / "best.pt").is_file():
-            summary["eval"] = closed_loop_eval(cfg, out / "best.pt", out / "eval")
+            summary["eval"] = closed_loop_eval(cfg, out / "best.pt", out / "eval", _resume_hint(out))
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if dist.is_initialized():
         dist.barrier()
     return summary
 
 
-def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step, log,
-                            ddp: Dist, critical_threshold: float | None = None) -> dict:
+def _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step,
+                            log: MetricsLog | None, ddp: Dist, critical_threshold: float | None = None) -> dict:
     if not val_idx or not ddp.main:
         return {}
     res = validate(planner, dataset, val_idx, cfg.batch_size, device, cfg.val_batches, n_experts,
                    centres.to(device), scale.to(device), critical_threshold, cfg.loss.keyframe_speed,
                    cfg.val_response)
-    log.log(step, {k: v for k, v in res.items() if k != "activation"})
+    if log is not None:  # None: the step's validation is logged already (a resumed run's last)
+        log.log(step, {k: v for k, v in res.items() if k != "activation"})
     response = "".join(f", {k.removeprefix('val/response/')} response {v:.3f} m" for k, v in res.items()
                        if k.startswith("val/response/") and not k.endswith("_samples"))
     heads = "".join(f", {k.removeprefix('val/')} {v:.2f}" for k, v in res.items()
@@ -1318,9 +1330,24 @@ def check_run_config(cfg: ImitateConfig) -> None:
         load_benchmark(closing_eval_config(cfg).benchmark)
 
 
-def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path) -> dict:
-    """Evaluate ``checkpoint`` in closed loop on ``cfg.eval_benchmark``; the summary lands in ``out``."""
-    from d2p_rl.evaluate import evaluate_checkpoint
+def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path, resume_hint: str | None = None) -> dict:
+    """Evaluate ``checkpoint`` in closed loop on ``cfg.eval_benchmark``; the summary lands in ``out``.
 
-    s = evaluate_checkpoint(closing_eval_config(cfg), checkpoint, out, label=f"checkpoint {checkpoint.name}")
+    SIGINT / SIGTERM stop it after the episodes under way, which ``out/routes.jsonl`` keeps (``resume_hint`` says
+    how to go on); called again on the same ``out`` it finishes that evaluation, or starts it afresh if it was
+    another one (a resumed run given another ``eval_benchmark``)."""
+    from d2p_rl.evaluate import PARTIAL, evaluate_checkpoint
+
+    ecfg, label = closing_eval_config(cfg), f"checkpoint {checkpoint.name}"
+    s = None
+    with StopRequest() as stop:
+        if (out / PARTIAL).is_file():
+            try:
+                s = evaluate_checkpoint(ecfg, checkpoint, out, label=label, resume=True, stop=stop,
+                                        resume_hint=resume_hint)
+            except ConfigError as err:
+                warnings.warn(f"{out / PARTIAL} is from another evaluation ({err}); evaluating afresh", stacklevel=2)
+                (out / PARTIAL).unlink()
+        if s is None:
+            s = evaluate_checkpoint(ecfg, checkpoint, out, label=label, stop=stop, resume_hint=resume_hint)
     return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed", "wall_s")}  # wall_s: evaluate's own clock

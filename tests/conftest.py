@@ -30,3 +30,50 @@ def sigint_as_in_a_terminal():
         signal.signal(signal.SIGINT, signal.default_int_handler)
     yield
     signal.signal(signal.SIGINT, before)
+
+
+def _live_members(pgid: int) -> list[int]:
+    """The processes of group ``pgid`` that are still running (not zombies), from /proc."""
+    from pathlib import Path
+
+    live = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            live.append(int(stat.parent.name))
+    return live
+
+
+@pytest.fixture
+def group_sigterm():
+    """``run(args, cwd, ready)``: start ``python -m d2p_rl ARGS`` in its own process group (as a batch job is), wait
+    until ``ready()`` holds, send SIGTERM to the whole group (a scheduler's pre-emption reaches the workers too)
+    and return the command's stderr once it has exited 130 leaving no process of its group running."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def run(args: list[str], cwd, ready, timeout: float = 180.0) -> str:
+        proc = subprocess.Popen([sys.executable, "-m", "d2p_rl", *args], start_new_session=True, cwd=cwd,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + timeout
+        while not ready():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                pytest.fail(f"never ready (exit {proc.returncode}): {proc.communicate()[1][-2000:]}")
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130, err[-3000:]
+        assert "Traceback" not in err, err[-3000:]
+        deadline = time.monotonic() + 10
+        while _live_members(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _live_members(proc.pid)  # no worker left behind (zombies wait for their reaper, not on us)
+        return err
+
+    return run

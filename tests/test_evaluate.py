@@ -5,9 +5,6 @@ import csv
 import json
 import os
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -209,40 +206,14 @@ def test_a_second_signal_stops_at_once_and_the_run_still_resumes(tmp_path, monke
     _same_summary(ref, run)
 
 
-def _live_members(pgid: int) -> list[int]:
-    """The processes of group ``pgid`` that are still running (not zombies), from /proc."""
-    live = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            live.append(int(stat.parent.name))
-    return live
-
-
-@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process groups from /proc")
-def test_sigterm_to_the_process_group_stops_a_pooled_evaluation_that_resumes(tmp_path):
+def test_sigterm_to_the_process_group_stops_a_pooled_evaluation_that_resumes(tmp_path, group_sigterm):
     """A scheduler's SIGTERM reaches every process of the job, pool workers too: the parent stops with what
     finished (it does not wait on a dead worker's episode), and --resume completes it."""
     ref, run = tmp_path / "ref", tmp_path / "run"
-    cmd = [sys.executable, "-m", "d2p_rl", "evaluate", "--config", "smoke", "--episodes", "3"]
-    proc = subprocess.Popen([*cmd, "--workers", "2", "--out", str(run)], start_new_session=True, cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = run / ev.PARTIAL
-    deadline = time.monotonic() + 120
-    while not (partial.is_file() and len(partial.read_text().splitlines()) >= 2):
-        assert proc.poll() is None and time.monotonic() < deadline, "no episode finished"
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "continue with d2p-rl evaluate --resume" in err and "Traceback" not in err
-    deadline = time.monotonic() + 10
-    while _live_members(proc.pid) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not _live_members(proc.pid)  # no worker left behind (zombies wait for their reaper, not on us)
+    err = group_sigterm(["evaluate", "--config", "smoke", "--episodes", "3", "--workers", "2", "--out", str(run)],
+                        tmp_path, lambda: partial.is_file() and len(partial.read_text().splitlines()) >= 2)
+    assert "continue with d2p-rl evaluate --resume" in err
     assert not (run / "summary.json").exists()
     assert main(["evaluate", "--resume", str(run), "workers=1"]) == 0
     assert main(["evaluate", "--config", "smoke", "--episodes", "3", "--out", str(ref)]) == 0

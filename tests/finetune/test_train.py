@@ -240,3 +240,28 @@ def test_a_signal_in_the_starting_evaluation_stops_before_collecting(tmp_path, t
     summary = finetune(cfg, resume=str(tmp_path), checkpoint=str(tiny_checkpoint))
     assert evaluated == ["iter_0000", "iter_0001"]  # the start once, then the end of the resumed run
     assert summary["iterations"] == 1 and summary["baseline_ds"] == last["baseline_ds"]
+
+
+def test_sigterm_to_the_process_group_stops_a_run_whose_collector_workers_it_kills(tmp_path, tiny_checkpoint,
+                                                                                    tiny_bench, group_sigterm):
+    """A scheduler's SIGTERM reaches the MultiSyncCollector's workers too: they die mid-batch, and the run stops at
+    the last iteration's boundary with last.pt written (not torchrl's "process failed" traceback); --resume
+    finishes it."""
+    from d2p_rl.cli import main
+
+    run = tmp_path / "run"
+    args = ["--checkpoint", str(tiny_checkpoint), "--workers", "2", "frames_per_batch=100", "total_frames=400",
+            f"eval_benchmark={tiny_bench}", "eval_at_start=false", "checkpoint_every=10"]
+
+    def iterations_logged() -> int:
+        return len(_rows(run)) if (run / "metrics.csv").is_file() else 0
+
+    err = group_sigterm(["finetune", "--config", "smoke", *args, "--out", str(run)], tmp_path,
+                        lambda: iterations_logged() >= 1)
+    assert "last.pt holds it: continue the run with --resume" in err
+    last = load_checkpoint(run / "last.pt")
+    assert 1 <= last["iteration"] < 4 and last["frames"] == 100 * last["iteration"]
+    assert not (run / "summary.json").exists()
+    assert main(["finetune", "--resume", str(run)]) == 0
+    assert load_checkpoint(run / "last.pt")["iteration"] == 4
+    assert [r["step"] for r in _rows(run)] == ["1", "2", "3", "4"]

@@ -456,3 +456,48 @@ def test_a_dataset_without_contrast_gap_reads_it_as_zeros(tmp_path):
     batch = ds.load_into_memory().batch(np.arange(len(ds)))
     assert not batch["contrast_gap"].any() and not batch["contrast_valid"].any()
     assert batch["contrast_waypoints"].shape == (len(ds), S.T_FUTURE, 2)
+
+
+def test_a_signal_stops_the_collection_after_its_episode_and_the_cli_resumes_it(tmp_path, monkeypatch):
+    """SIGTERM while an episode is collected: that episode is finished and written, no other starts, the run
+    stops as interrupted saying how to continue, and ``d2p-rl collect --resume --out DIR`` alone (DIR's own
+    config.yaml, not the default one) completes the dataset an uninterrupted run writes."""
+    import signal
+
+    from d2p_rl.cli import main
+
+    cfg = small_config(episodes=4)
+    collect(cfg, out=tmp_path / "whole")
+    real = collect_module.rollout_episode
+
+    def signal_in_episode_1(cfg, index):
+        if index == 1:
+            signal.raise_signal(signal.SIGTERM)
+        return real(cfg, index)
+
+    monkeypatch.setattr(collect_module, "rollout_episode", signal_in_episode_1)
+    before = signal.getsignal(signal.SIGTERM)
+    run = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt, match=rf"stopped by SIGTERM after 2 of 4 episodes; {run} holds them: "
+                                                rf"continue with d2p-rl collect --resume --out {run}"):
+        collect(cfg, out=run)
+    assert signal.getsignal(signal.SIGTERM) == before
+    assert [e["index"] for e in load_manifest(run)["episodes"]] == [0, 1]
+    monkeypatch.setattr(collect_module, "rollout_episode", real)
+    assert main(["collect", "--resume", "--out", str(run)]) == 0
+    assert_same_dataset(tmp_path / "whole", run)
+
+
+def test_sigterm_to_the_process_group_stops_a_pooled_collection_that_resumes(tmp_path, group_sigterm):
+    """A scheduler's SIGTERM reaches the collection's workers too: the parent keeps the written episodes, says how
+    to continue instead of failing on the dead pool, and --resume completes the dataset."""
+    from d2p_rl.cli import main
+
+    run, ref = tmp_path / "run", tmp_path / "ref"
+    err = group_sigterm(["collect", "--config", "smoke", "episodes=8", "workers=2", "--out", str(run)], tmp_path,
+                        lambda: len(discover_episodes(run)) >= 2)
+    assert f"continue with d2p-rl collect --resume --out {run}" in err
+    assert 2 <= len(load_manifest(run)["episodes"]) < 8
+    assert main(["collect", "--resume", "--out", str(run), "workers=1"]) == 0
+    collect(load_config(CollectConfig, "collect", "smoke", ["episodes=8"]), out=ref)
+    assert_same_dataset(ref, run)

@@ -727,3 +727,28 @@ def test_checkpoint_records_how_its_rasters_were_drawn_and_the_env_must_draw_the
     # two datasets drawn differently cannot train one planner
     with pytest.raises(ConfigError, match="env.vru_margin"):
         imitate(_cfg(max_steps=1, extra_data=[str(data)]), out=tmp_path / "mixed", data=grown)
+
+
+def test_sigterm_to_the_process_group_in_the_closing_evaluation_and_the_resume_that_finishes_it(data, tmp_path,
+                                                                                                group_sigterm):
+    """A scheduler's SIGTERM while the trained run evaluates itself (pool workers included): the run stops naming
+    ``imitate --resume``, and the resumed run finishes that evaluation without training again, writing the summary,
+    validation and expert-activation report an uninterrupted run writes."""
+    from d2p_rl.cli import main
+
+    run, ref = tmp_path / "run", tmp_path / "ref"
+    args = ["--config", "smoke", "--data", str(data), "eval_workers=2"]
+    err = group_sigterm(["imitate", *args, "--out", str(run)], tmp_path,
+                        lambda: (run / "eval" / "routes.jsonl").is_file())
+    assert f"continue with d2p-rl imitate --resume {run}" in err
+    assert not (run / "summary.json").exists()
+    last = load_checkpoint(run / "last.pt")
+    assert main(["imitate", "--resume", str(run)]) == 0
+    assert load_checkpoint(run / "last.pt")["step"] == last["step"]
+    assert main(["imitate", *args, "--out", str(ref)]) == 0
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (run, ref))
+    assert a["eval"]["ds"] == b["eval"]["ds"] and a["eval"]["n_routes"] == b["eval"]["n_routes"]
+    assert a["val/ade"] == pytest.approx(b["val/ade"], rel=1e-5)
+    ea, eb = (json.loads((d / "expert_activation.json").read_text()) for d in (run, ref))
+    assert ea and ea.keys() == eb.keys() and all(ea[k]["counts"] == eb[k]["counts"] for k in ea)
+    assert not (run / "eval" / "routes.jsonl").exists()

@@ -26,6 +26,7 @@ import json
 import math
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -199,6 +200,10 @@ def read_partial(path: Path) -> tuple[dict, dict[int, list[dict]], float]:
     return header, done, wall
 
 
+class OtherEvaluation(ConfigError):
+    """The unfinished evaluation in a folder is not the one asked for (another planner, config or episode list)."""
+
+
 def _resume_state(out: Path, cfg: EvalConfig, header: dict) -> tuple[dict, dict[int, list[dict]], float]:
     """The recorded header, finished episodes and wall seconds of the evaluation in ``out``, after checking that
     it is this one: the same policy (a checkpoint by its contents), the same config but :data:`RESUME_MAY_CHANGE`,
@@ -211,20 +216,20 @@ def _resume_state(out: Path, cfg: EvalConfig, header: dict) -> tuple[dict, dict[
     recorded, done, wall = read_partial(path)
     if "sha256" in header and "sha256" in recorded:  # first: another planner also draws other rasters (env.*)
         if recorded["sha256"] != header["sha256"]:
-            raise ConfigError(f"--resume {out}: the checkpoint {header['checkpoint']} is not the file it evaluated "
-                              f"({recorded['checkpoint']}): another file's contents (sha256 {header['sha256'][:12]} "
-                              f"against {recorded['sha256'][:12]})")
+            raise OtherEvaluation(f"--resume {out}: the checkpoint {header['checkpoint']} is not the file it "
+                                  f"evaluated ({recorded['checkpoint']}): another file's contents (sha256 "
+                                  f"{header['sha256'][:12]} against {recorded['sha256'][:12]})")
     elif recorded.get("policy") != header["policy"] or "sha256" in header or "sha256" in recorded:
-        raise ConfigError(f"--resume {out}: it evaluated {recorded.get('policy')!r}, not {header['policy']!r}")
+        raise OtherEvaluation(f"--resume {out}: it evaluated {recorded.get('policy')!r}, not {header['policy']!r}")
     changes = config_changes(run_config(out), cfg, RESUME_MAY_CHANGE)
     if changes:
-        raise ConfigError(f"--resume {out}: the config differs from the one the evaluation started with ("
-                          + "; ".join(changes) + f"); only {', '.join(RESUME_MAY_CHANGE)} may change")
+        raise OtherEvaluation(f"--resume {out}: the config differs from the one the evaluation started with ("
+                              + "; ".join(changes) + f"); only {', '.join(RESUME_MAY_CHANGE)} may change")
     for key in ("jobs", "env", "channel"):
         if recorded.get(key) != json.loads(json.dumps(header[key])):
-            raise ConfigError(f"--resume {out}: the benchmark's {'episodes' if key == 'jobs' else key + ' settings'} "
-                              f"differ from the ones recorded in {path} (benchmark={cfg.benchmark}: was its file "
-                              "edited?)")
+            what = "episodes" if key == "jobs" else f"{key} settings"
+            raise OtherEvaluation(f"--resume {out}: the benchmark's {what} differ from the ones recorded in {path} "
+                                  f"(benchmark={cfg.benchmark}: was its file edited?)")
     return recorded, done, wall
 
 
@@ -429,3 +434,18 @@ def evaluate_checkpoint(cfg: EvalConfig, checkpoint: Path | str, out: Path | Non
               if out is not None else None)
     return evaluate_policy(cfg, factory, out, label=label, resume=resume, stop=stop, source=source,
                            resume_hint=resume_hint)
+
+
+def evaluate_into(cfg: EvalConfig, checkpoint: Path | str, out: Path, label: str, stop: StopRequest | None = None,
+                  resume_hint: str | None = None) -> dict:
+    """:func:`evaluate_checkpoint` into ``out`` for a run that evaluates its own checkpoints (``imitate``'s closing
+    evaluation, ``finetune``'s): the evaluation ``out`` holds unfinished (the run was stopped in it) is finished
+    when it is this one, and started afresh when it is another (a resumed run given another benchmark; its
+    ``routes.jsonl`` is then replaced)."""
+    if (Path(out) / PARTIAL).is_file():
+        try:
+            return evaluate_checkpoint(cfg, checkpoint, out, label=label, resume=True, stop=stop,
+                                       resume_hint=resume_hint)
+        except OtherEvaluation as err:
+            warnings.warn(f"{Path(out) / PARTIAL} is another evaluation ({err}): evaluating afresh", stacklevel=2)
+    return evaluate_checkpoint(cfg, checkpoint, out, label=label, stop=stop, resume_hint=resume_hint)

@@ -29,6 +29,7 @@ import ctypes.util
 import multiprocessing as mp
 import os
 import signal
+import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -124,6 +125,9 @@ def stop_workers(pool: ProcessPoolExecutor) -> None:
             process.terminate()
 
 
+STOP_GRACE_S = 1.0  # [s] a broken pool waits this long for the stop request of the signal that broke it
+
+
 def run_pooled(fn: Callable[[Any], Any], jobs: Mapping[int, Any], workers: int,
                record: Callable[[int, Any], None], asked: Callable[[], bool], what: str = "worker") -> None:
     """``fn(job)`` for each of ``jobs`` (by index) in ``workers`` spawned processes (:func:`worker_init`), one job
@@ -131,8 +135,9 @@ def run_pooled(fn: Callable[[Any], Any], jobs: Mapping[int, Any], workers: int,
     and those under way finish and are recorded.
 
     A worker that dies (a group-wide SIGTERM, the OOM killer) breaks the pool instead of leaving its job
-    unanswered (``multiprocessing.Pool`` waits for it forever, CPython issue 22393): after a stop request that
-    is the stop (return), otherwise :class:`WorkerDied` naming ``what`` ("an evaluation worker"). An exception
+    unanswered (``multiprocessing.Pool`` waits for it forever, CPython issue 22393): after a stop request (one
+    that arrives within :data:`STOP_GRACE_S`, for a scheduler that signals the workers before the parent) that is
+    the stop (return), otherwise :class:`WorkerDied` naming ``what`` ("an evaluation worker"). An exception
     of ``fn`` or of ``record``, or a second signal (``KeyboardInterrupt``), ends the workers at once and is
     raised."""
     queue = deque(jobs.items())
@@ -152,6 +157,9 @@ def run_pooled(fn: Callable[[Any], Any], jobs: Mapping[int, Any], workers: int,
                         record(i, future.result())
                 failed = next((f.exception() for f in finished if f.exception() is not None), None)
                 if isinstance(failed, BrokenProcessPool):
+                    deadline = time.monotonic() + STOP_GRACE_S  # a scheduler may signal the workers first
+                    while not asked() and time.monotonic() < deadline:
+                        time.sleep(0.05)
                     if asked():
                         return
                     raise WorkerDied(f"{what} process died (killed by a signal or out of memory)") from failed

@@ -55,6 +55,7 @@ from d2p_rl.config import (
     warn_resume_changes,
 )
 from d2p_rl.envs.scoring import STATUS
+from d2p_rl.evaluate import PARTIAL
 from d2p_rl.finetune.algorithms import AlgoContext, OnPolicyAlgorithm, build_algorithm
 from d2p_rl.finetune.config import FinetuneConfig
 from d2p_rl.finetune.env import EnvFactory, check_disjoint_seeds
@@ -107,9 +108,21 @@ def env_factories(cfg: FinetuneConfig, planner: Planner, model_config: dict, rou
             for w in range(cfg.workers)]
 
 
+class _Finished(Exception):
+    """A resumed run found its budget spent: it goes straight to its closing files."""
+
+
 def killed_workers(collector: Collector | MultiSyncCollector) -> list[int]:
     """The exit codes of the collector's worker processes that a signal ended (negative; none in-process)."""
-    return [p.exitcode for p in getattr(collector, "procs", []) if p.exitcode is not None and p.exitcode < 0]
+    codes = []
+    for p in getattr(collector, "procs", []):
+        try:
+            code = p.exitcode
+        except ValueError:  # closed: torchrl ends and closes the others once one has died
+            continue
+        if code is not None and code < 0:
+            codes.append(code)
+    return codes
 
 
 def build_collector(cfg: FinetuneConfig, factories: list[EnvFactory], policy) -> Collector | MultiSyncCollector:
@@ -237,13 +250,16 @@ def plot_learning_curve(metrics_csv: Path, out_png: Path) -> None:
 # evaluation and checkpoints
 
 
-def closed_loop_eval(cfg: FinetuneConfig, checkpoint: Path, out: Path) -> dict:
-    """Evaluate the planner of ``checkpoint`` (deterministic) on the held-out benchmark; summary into ``out``."""
-    from d2p_rl.evaluate import EvalConfig, evaluate_checkpoint
+def closed_loop_eval(cfg: FinetuneConfig, checkpoint: Path, out: Path, stop: StopRequest | None = None,
+                     resume_hint: str | None = None) -> dict:
+    """Evaluate the planner of ``checkpoint`` (deterministic) on the held-out benchmark; summary into ``out``. An
+    unfinished evaluation of the same checkpoint in ``out`` (the run was stopped in it) is finished; ``stop`` ends it
+    after the episodes under way (:func:`~d2p_rl.evaluate.evaluate_into`)."""
+    from d2p_rl.evaluate import EvalConfig, evaluate_into
 
     ecfg = load_config(EvalConfig, "evaluate", cfg.eval_config,
                        [f"benchmark={cfg.eval_benchmark}", f"workers={cfg.eval_workers}"])
-    return evaluate_checkpoint(ecfg, checkpoint, out, label=f"finetune {checkpoint.name}")
+    return evaluate_into(ecfg, checkpoint, out, f"finetune {checkpoint.name}", stop, resume_hint)
 
 
 def _eval_episodes(cfg: FinetuneConfig) -> int:
@@ -346,18 +362,15 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
     log.truncate(iteration)
     eval_dir = out / "eval"
 
-    def evaluate(tag: int) -> dict[str, float]:
-        """Closed-loop DS of the current planner (written as last.pt first); keeps best.pt. Returns eval/ metrics."""
+    def evaluate(tag: int, resave: bool = True) -> dict[str, float]:
+        """Closed-loop DS of the current planner (written as last.pt first, unless ``resave`` is off: a resumed run
+        finishing the evaluation it was stopped in); keeps best.pt. Returns eval/ metrics. A stop ends it after
+        the episodes under way; the resumed run finishes it."""
         nonlocal best_ds
-        save_checkpoint(out / "last.pt", payload())
-        try:
-            res = closed_loop_eval(cfg, out / "last.pt", eval_dir / f"iter_{tag:04d}")
-        except WorkerDied:  # a group-wide SIGTERM reached the evaluation's workers: the stop it asked for
-            if not stop.pending:
-                raise
-            raise Interrupted(f"stopped by {stop.name} in the evaluation of iteration {tag} (its workers were "
-                              f"killed); {out / 'last.pt'} holds iteration {tag}, not evaluated: continue the run "
-                              "with --resume") from None
+        if resave:
+            save_checkpoint(out / "last.pt", payload())
+        res = closed_loop_eval(cfg, out / "last.pt", eval_dir / f"iter_{tag:04d}", stop,
+                               f"d2p-rl finetune --resume {out}")
         if res["ds"] > best_ds:
             best_ds = res["ds"]
             save_checkpoint(out / "best.pt", {**payload(), "best_ds": best_ds})
@@ -366,9 +379,10 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         return {"eval/ds": res["ds"], "eval/rc": res["rc"], "eval/is": res["is"], "eval/n_routes": res["n_routes"],
                 "eval/n_failed": res["n_failed"], "eval/best_ds": best_ds}
 
-    # SIGINT / SIGTERM: the iteration under way (collection, update, evaluation) finishes, last.pt is written and
-    # the run stops as interrupted; --resume continues it (d2p_rl/signals.py). The collector's and the
-    # evaluation's worker processes leave Ctrl-C to this one (d2p_rl.runtime.worker_init).
+    # SIGINT / SIGTERM: the iteration under way (collection, update) finishes, last.pt is written and the run stops
+    # as interrupted; --resume continues it (d2p_rl/signals.py). An evaluation stops after its episodes under way and
+    # the resumed run finishes it. The collector's and the evaluation's worker processes leave Ctrl-C to this one
+    # (d2p_rl.runtime.worker_init); a group-wide SIGTERM kills them, and the run stops at the last boundary.
     stop = StopRequest().install()
 
     def halt_if_asked() -> None:
@@ -377,17 +391,27 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
             raise Interrupted(f"stopped by {stop.name} after iteration {iteration}; {out / 'last.pt'} holds it: "
                               "continue the run with --resume")
 
+    budget_s = cfg.max_minutes * 60.0
+
+    def finished() -> bool:
+        return bool((cfg.total_frames and frames >= cfg.total_frames) or (budget_s and elapsed >= budget_s))
+
+    # a resumed run stopped in an evaluation (its routes.jsonl is there) finishes it first, from last.pt as it was
+    cut = last is not None and bool(cfg.eval_benchmark) and (eval_dir / f"iter_{iteration:04d}" / PARTIAL).is_file()
     collector: Collector | MultiSyncCollector | None = None
     bar = None
     try:
-        if cfg.eval_benchmark and cfg.eval_at_start and last is None:
-            start = evaluate(0)
+        if cfg.eval_benchmark and ((cfg.eval_at_start and last is None) or (cut and iteration == 0)):
+            start = evaluate(0, resave=not cut)
             baseline_ds = start["eval/ds"]
             log.log(0, {**start, "charts/frames": 0, "charts/iteration": 0})
+        elif cut:
+            log.amend(iteration, evaluate(iteration, resave=False))
         halt_if_asked()
+        if finished():  # a resumed run that had used its budget: nothing more to collect
+            raise _Finished
         factories = env_factories(cfg, planner, model_config, round_=iteration)
         collector = build_collector(cfg, factories, policy)
-        budget_s = cfg.max_minutes * 60.0
         bar = tqdm(total=cfg.total_frames or None, initial=frames, desc=f"finetune {cfg.algo}", unit="frame")
         t_collect = time.perf_counter()
         batches = iter(collector)
@@ -397,7 +421,7 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
             except StopIteration:
                 break
             except RuntimeError as err:  # torchrl's word for a worker that died (a group-wide SIGTERM, the OOM killer)
-                if not (stop.pending or killed_workers(collector)):
+                if not killed_workers(collector):
                     raise
                 halt_if_asked()  # the stop the signal asked for, at the last iteration's boundary
                 save_checkpoint(out / "last.pt", payload())
@@ -412,18 +436,23 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
             metrics.update(router_metrics(split, batch))
             t_update = time.perf_counter()
             metrics.update(algorithm.update(batch, iteration - 1))
-            collector.update_policy_weights_()
+            if not stop.pending:  # no next batch after a stop (and dead workers would not answer for a minute)
+                collector.update_policy_weights_()
             update_s = time.perf_counter() - t_update
             elapsed += collect_s + update_s
             metrics.update({"charts/SPS": frames / max(elapsed, 1e-9), "charts/collect_fps": n_frames / collect_s,
                             "charts/collect_s": collect_s, "charts/update_s": update_s, "charts/frames": frames,
                             "charts/iteration": iteration, "charts/workers": cfg.workers})
-            done = bool((cfg.total_frames and frames >= cfg.total_frames) or (budget_s and elapsed >= budget_s))
+            done = finished()
             if cfg.eval_benchmark and ((cfg.eval_every and iteration % cfg.eval_every == 0) or done):
-                metrics.update(evaluate(iteration))
-            elif iteration % cfg.checkpoint_every == 0 or done:
-                save_checkpoint(out / "last.pt", payload())
-            log.log(iteration, metrics)
+                log.log(iteration, metrics)  # first: a stop in the evaluation keeps the iteration's metrics
+                evaluated = evaluate(iteration)
+                metrics.update(evaluated)
+                log.amend(iteration, evaluated)
+            else:
+                if iteration % cfg.checkpoint_every == 0 or done:
+                    save_checkpoint(out / "last.pt", payload())
+                log.log(iteration, metrics)
             bar.update(n_frames)
             bar.set_postfix(ds=f"{metrics['rollout/ds']:.1f}", kl=f"{metrics['losses/approx_kl']:.4f}",
                             sps=f"{metrics['charts/SPS']:.1f}")
@@ -431,6 +460,8 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
                 break
             halt_if_asked()
             t_collect = time.perf_counter()
+    except _Finished:
+        pass
     finally:
         stop.restore()
         if bar is not None:

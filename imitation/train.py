@@ -504,6 +504,27 @@ class MetricsLog:
             if isinstance(v, (int, float)) and math.isfinite(v):
                 self.writer.add_scalar(k, v, step)
 
+    def amend(self, step: int, metrics: dict[str, float]) -> None:
+        """Add ``metrics`` to the row of ``step`` logged last (e.g. an evaluation that came after it; a resumed run
+        finishing one), or log them as its row when there is none."""
+        if not self.enabled:
+            return
+        row = next((r for r in reversed(self.rows) if int(float(r["step"])) == step), None)
+        if row is None:
+            self.log(step, metrics)
+            return
+        row.update(metrics)
+        self.columns += [k for k in metrics if k not in self.columns]
+        self._rewrite = True
+        with open(self.path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.columns)
+            w.writeheader()
+            w.writerows(self.rows)
+        self._rewrite = False
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                self.writer.add_scalar(k, v, step)
+
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
@@ -1211,6 +1232,9 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             with ema.applied() if ema is not None else nullcontext():
                 last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
                                                    scale, step, None, ddp, critical_threshold)
+            if last_val and last_val["val/ade"] < best_ade:  # killed before it kept the last epoch's best
+                best_ade = last_val["val/ade"]
+                save("best.pt")
     finally:
         stop.restore()
         bar.close()
@@ -1334,20 +1358,10 @@ def closed_loop_eval(cfg: ImitateConfig, checkpoint: Path, out: Path, resume_hin
     """Evaluate ``checkpoint`` in closed loop on ``cfg.eval_benchmark``; the summary lands in ``out``.
 
     SIGINT / SIGTERM stop it after the episodes under way, which ``out/routes.jsonl`` keeps (``resume_hint`` says
-    how to go on); called again on the same ``out`` it finishes that evaluation, or starts it afresh if it was
-    another one (a resumed run given another ``eval_benchmark``)."""
-    from d2p_rl.evaluate import PARTIAL, evaluate_checkpoint
+    how to go on); called again on the same ``out`` it finishes that evaluation
+    (:func:`~d2p_rl.evaluate.evaluate_into`)."""
+    from d2p_rl.evaluate import evaluate_into
 
-    ecfg, label = closing_eval_config(cfg), f"checkpoint {checkpoint.name}"
-    s = None
     with StopRequest() as stop:
-        if (out / PARTIAL).is_file():
-            try:
-                s = evaluate_checkpoint(ecfg, checkpoint, out, label=label, resume=True, stop=stop,
-                                        resume_hint=resume_hint)
-            except ConfigError as err:
-                warnings.warn(f"{out / PARTIAL} is from another evaluation ({err}); evaluating afresh", stacklevel=2)
-                (out / PARTIAL).unlink()
-        if s is None:
-            s = evaluate_checkpoint(ecfg, checkpoint, out, label=label, stop=stop, resume_hint=resume_hint)
+        s = evaluate_into(closing_eval_config(cfg), checkpoint, out, f"checkpoint {checkpoint.name}", stop, resume_hint)
     return {k: s[k] for k in ("ds", "rc", "is", "n_routes", "n_failed", "wall_s")}  # wall_s: evaluate's own clock

@@ -48,32 +48,42 @@ def _live_members(pgid: int) -> list[int]:
 
 
 @pytest.fixture
-def group_sigterm():
+def group_sigterm(tmp_path):
     """``run(args, cwd, ready)``: start ``python -m d2p_rl ARGS`` in its own process group (as a batch job is), wait
     until ``ready()`` holds, send SIGTERM to the whole group (a scheduler's pre-emption reaches the workers too)
-    and return the command's stderr once it has exited 130 leaving no process of its group running."""
+    and return the command's stderr once it has exited 130 leaving no process of its group running (Linux: /proc)."""
     import signal
     import subprocess
     import sys
     import time
 
+    if not os.path.isdir("/proc/self"):
+        pytest.skip("the process-group checks read /proc")
+
     def run(args: list[str], cwd, ready, timeout: float = 180.0) -> str:
-        proc = subprocess.Popen([sys.executable, "-m", "d2p_rl", *args], start_new_session=True, cwd=cwd,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + timeout
-        while not ready():
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                pytest.fail(f"never ready (exit {proc.returncode}): {proc.communicate()[1][-2000:]}")
-            time.sleep(0.05)
-        os.killpg(proc.pid, signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-        assert proc.returncode == 130, err[-3000:]
-        assert "Traceback" not in err, err[-3000:]
-        deadline = time.monotonic() + 10
-        while _live_members(proc.pid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _live_members(proc.pid)  # no worker left behind (zombies wait for their reaper, not on us)
-        return err
+        log = tmp_path / f"stderr_{time.monotonic_ns()}.txt"  # a file, not a pipe: a long progress bar never blocks
+        with open(log, "w") as err_file:
+            proc = subprocess.Popen([sys.executable, "-m", "d2p_rl", *args], start_new_session=True, cwd=cwd,
+                                    stdout=subprocess.DEVNULL, stderr=err_file)
+        try:
+            deadline = time.monotonic() + timeout
+            while not ready():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(f"never ready (exit {proc.poll()}): {log.read_text()[-2000:]}")
+                time.sleep(0.05)
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=120)
+            err = log.read_text()
+            assert proc.returncode == 130, err[-3000:]
+            assert "Traceback" not in err, err[-3000:]
+            deadline = time.monotonic() + 10
+            while _live_members(proc.pid) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert not _live_members(proc.pid)  # no worker left behind (zombies wait for their reaper, not on us)
+            return err
+        finally:
+            if _live_members(proc.pid):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
     return run

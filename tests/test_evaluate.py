@@ -265,3 +265,33 @@ def test_a_dead_worker_fails_the_evaluation_instead_of_hanging_it(tmp_path):
         evaluate_policy(cfg, DiesOnVruEmerging, tmp_path / "out")
     assert not (tmp_path / "out" / "summary.json").exists()
     assert json.loads((tmp_path / "out" / ev.PARTIAL).read_text().splitlines()[0])["header"]
+
+
+def test_evaluate_into_finishes_the_runs_own_stopped_evaluation_and_replaces_another(tmp_path, monkeypatch):
+    """What imitate's closing evaluation and finetune's use: the unfinished evaluation of the same checkpoint in the
+    folder is finished (the missing episodes alone), one of another checkpoint is replaced, with a warning."""
+    from d2p_rl.checkpoint import save_checkpoint
+    from d2p_rl.config import to_dict
+    from d2p_rl.model import build_planner, load_planner_config
+    from d2p_rl.signals import StopRequest
+
+    ckpt, other = tmp_path / "a.pt", tmp_path / "b.pt"
+    for path, seed in ((ckpt, 0), (other, 1)):
+        mcfg = load_planner_config("tiny", overrides=[f"seed={seed}"])
+        save_checkpoint(path, {"model": build_planner(mcfg).state_dict(), "model_config": to_dict(mcfg)})
+    cfg = merge_config(EvalConfig, {"benchmark": "smoke", "episodes": 2})
+    ref = ev.evaluate_into(cfg, ckpt, tmp_path / "ref", "planner")
+    calls = _stop_after(monkeypatch, 1)
+    with StopRequest() as stop, pytest.raises(KeyboardInterrupt, match="after 1 of 4 episodes.*continue with X"):
+        ev.evaluate_into(cfg, ckpt, tmp_path / "run", "planner", stop, resume_hint="X")
+    calls = _count(monkeypatch)
+    assert ev.evaluate_into(cfg, ckpt, tmp_path / "run", "planner")["ds"] == ref["ds"]
+    assert len(calls) == 3
+    _same_summary(tmp_path / "ref", tmp_path / "run")
+    _stop_after(monkeypatch, 1)
+    with StopRequest() as stop, pytest.raises(KeyboardInterrupt):
+        ev.evaluate_into(cfg, other, tmp_path / "mixed", "planner", stop)
+    calls = _count(monkeypatch)
+    with pytest.warns(UserWarning, match="another evaluation .*another file's contents.*evaluating afresh"):
+        assert ev.evaluate_into(cfg, ckpt, tmp_path / "mixed", "planner")["ds"] == ref["ds"]
+    assert len(calls) == 4

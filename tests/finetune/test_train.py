@@ -224,9 +224,9 @@ def test_a_signal_in_the_starting_evaluation_stops_before_collecting(tmp_path, t
     evaluate = train.closed_loop_eval
     evaluated: list[str] = []
 
-    def evaluate_then_signal(cfg, checkpoint, out):
+    def evaluate_then_signal(cfg, checkpoint, out, *args):
         evaluated.append(out.name)
-        result = evaluate(cfg, checkpoint, out)
+        result = evaluate(cfg, checkpoint, out, *args)
         if len(evaluated) == 1:
             signal.raise_signal(signal.SIGTERM)
         return result
@@ -265,3 +265,77 @@ def test_sigterm_to_the_process_group_stops_a_run_whose_collector_workers_it_kil
     assert main(["finetune", "--resume", str(run)]) == 0
     assert load_checkpoint(run / "last.pt")["iteration"] == 4
     assert [r["step"] for r in _rows(run)] == ["1", "2", "3", "4"]
+
+
+def test_a_run_stopped_in_its_last_evaluation_resumes_by_finishing_it(tmp_path, tiny_checkpoint, monkeypatch):
+    """SIGTERM while the final iteration is evaluated (two routes, one worker): the route under way finishes, the
+    run stops naming finetune --resume with the iteration's training metrics logged; the resumed run plays only the
+    missing route, scores what an uninterrupted run scores, and collects nothing more."""
+    import d2p_rl.evaluate as ev
+
+    bench = tmp_path / "bench.yaml"
+    bench.write_text("routes:\n- {scenario: occluded_crossing, seed: 10000}\n- {scenario: vru_emerging, seed: 10001}\n"
+                     "env: {n_vehicles: 1, duration: 2.0}\n")
+    cfg = _cfg(bench, eval_at_start=False)  # 2 iterations, evaluated once, at the end
+    ref = finetune(cfg, out=tmp_path / "ref", algo="ppo", checkpoint=str(tiny_checkpoint))
+    run_route = ev.run_route
+    played: list[str] = []
+
+    def signal_in_first_route(job):
+        played.append(job["scenario"])
+        if len(played) == 1:
+            signal.raise_signal(signal.SIGTERM)
+        return run_route(job)
+
+    monkeypatch.setattr(ev, "run_route", signal_in_first_route)
+    run = tmp_path / "run"
+    hint = rf"after 1 of 2 episodes; .*continue with d2p-rl finetune --resume {run}"
+    with pytest.raises(KeyboardInterrupt, match=hint):
+        finetune(cfg, out=run, algo="ppo", checkpoint=str(tiny_checkpoint))
+    assert load_checkpoint(run / "last.pt")["iteration"] == 2
+    rows = _rows(run)
+    assert [r["step"] for r in rows] == ["1", "2"] and rows[1]["rollout/ds"] and not rows[1].get("eval/ds")
+    summary = finetune(cfg, resume=str(run), checkpoint=str(tiny_checkpoint))
+    assert played == ["occluded_crossing", "vru_emerging"]  # the resumed run played the missing route alone
+    assert summary["iterations"] == 2 and summary["frames"] == 200
+    assert summary["eval"]["ds"] == ref["eval"]["ds"] and summary["best_ds"] == ref["best_ds"]
+    rows = _rows(run)
+    assert [r["step"] for r in rows] == ["1", "2"] and float(rows[1]["eval/ds"]) == ref["eval"]["ds"]
+    assert not (run / "eval" / "iter_0002" / ev.PARTIAL).exists()
+
+
+def test_a_group_sigterm_between_collection_and_update_stops_without_waiting_on_dead_workers(
+        tmp_path, tiny_checkpoint, tiny_bench, monkeypatch):
+    """SIGTERM to the whole job just after a batch came in: the collector workers are dead before the update, the
+    run finishes the iteration, pushes no weights to them (torchrl would wait for their answer for a minute) and
+    stops with last.pt written; --resume finishes the run."""
+    import multiprocessing as mp
+    import os
+    import time
+
+    import d2p_rl.finetune.train as train
+
+    metrics_of = train.route_metrics
+    calls: list[int] = []
+
+    def group_sigterm_after_collection(batch):
+        if not calls:
+            workers = mp.active_children()
+            for p in workers:
+                os.kill(p.pid, signal.SIGTERM)
+            for p in workers:
+                p.join(timeout=30)
+            signal.raise_signal(signal.SIGTERM)
+        calls.append(1)
+        return metrics_of(batch)
+
+    monkeypatch.setattr(train, "route_metrics", group_sigterm_after_collection)
+    cfg = _cfg(tiny_bench, total_frames=300, workers=2, eval_at_start=False)
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt, match=r"after iteration 1; .*last\.pt holds it"):
+        finetune(cfg, out=tmp_path, algo="ppo", checkpoint=str(tiny_checkpoint))
+    assert time.monotonic() - t0 < 50  # (the weight sync's own timeout is 120 s)
+    assert load_checkpoint(tmp_path / "last.pt")["iteration"] == 1
+    monkeypatch.setattr(train, "route_metrics", metrics_of)
+    summary = finetune(cfg, resume=str(tmp_path), checkpoint=str(tiny_checkpoint))
+    assert summary["iterations"] == 3

@@ -495,9 +495,29 @@ def test_sigterm_to_the_process_group_stops_a_pooled_collection_that_resumes(tmp
 
     run, ref = tmp_path / "run", tmp_path / "ref"
     err = group_sigterm(["collect", "--config", "smoke", "episodes=8", "workers=2", "--out", str(run)], tmp_path,
-                        lambda: len(discover_episodes(run)) >= 2)
+                        lambda: (run / "manifest.json").is_file() and len(load_manifest(run)["episodes"]) >= 2)
     assert f"continue with d2p-rl collect --resume --out {run}" in err
     assert 2 <= len(load_manifest(run)["episodes"]) < 8
     assert main(["collect", "--resume", "--out", str(run), "workers=1"]) == 0
     collect(load_config(CollectConfig, "collect", "smoke", ["episodes=8"]), out=ref)
     assert_same_dataset(ref, run)
+
+
+def test_a_signal_in_the_last_episode_still_stops_the_caller(tmp_path, monkeypatch):
+    """A stop asked for while the last episode runs: the dataset is complete and summarised, and the stop is not
+    swallowed (imitate would otherwise train on with the scheduler's SIGTERM spent)."""
+    import signal
+
+    cfg = small_config(episodes=2)
+    real = collect_module.rollout_episode
+
+    def signal_in_episode_1(cfg, index):
+        if index == 1:
+            signal.raise_signal(signal.SIGTERM)
+        return real(cfg, index)
+
+    monkeypatch.setattr(collect_module, "rollout_episode", signal_in_episode_1)
+    with pytest.raises(KeyboardInterrupt, match=rf"after the last episode; {tmp_path} is complete: continue with R"):
+        collect(cfg, out=tmp_path, resume_hint="R")
+    assert [e["index"] for e in load_manifest(tmp_path)["episodes"]] == [0, 1]
+    assert json.loads((tmp_path / "summary.json").read_text())["episodes"] == 2

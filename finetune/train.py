@@ -31,6 +31,7 @@ import json
 import math
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, replace
 from datetime import datetime
 from pathlib import Path
@@ -106,10 +107,6 @@ def env_factories(cfg: FinetuneConfig, planner: Planner, model_config: dict, rou
                        (cfg.train_seed_start, cfg.train_seed_end), cfg.seed, worker=w, round=round_, threads=threads,
                        noise_hold=hold)
             for w in range(cfg.workers)]
-
-
-class _Finished(Exception):
-    """A resumed run found its budget spent: it goes straight to its closing files."""
 
 
 def killed_workers(collector: Collector | MultiSyncCollector) -> list[int]:
@@ -398,6 +395,27 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
 
     # a resumed run stopped in an evaluation (its routes.jsonl is there) finishes it first, from last.pt as it was
     cut = last is not None and bool(cfg.eval_benchmark) and (eval_dir / f"iter_{iteration:04d}" / PARTIAL).is_file()
+
+    def batches(collector: Collector | MultiSyncCollector) -> Iterator[TensorDictBase]:
+        """The collector's batches. A worker that a signal killed (a group-wide SIGTERM, the OOM killer; torchrl says
+        "At least one process failed") ends the run at the last iteration's boundary, last.pt written: the stop
+        the signal asked for, or else :class:`WorkerDied` naming --resume."""
+        it = iter(collector)
+        while True:
+            try:
+                batch = next(it)
+            except StopIteration:
+                return
+            except RuntimeError as err:
+                if not killed_workers(collector):
+                    raise
+                halt_if_asked()
+                save_checkpoint(out / "last.pt", payload())
+                raise WorkerDied(f"a collector worker process died (exit codes {killed_workers(collector)}: killed "
+                                 f"by a signal or out of memory); {out / 'last.pt'} holds iteration {iteration}: "
+                                 "continue the run with --resume") from err
+            yield batch
+
     collector: Collector | MultiSyncCollector | None = None
     bar = None
     try:
@@ -408,60 +426,44 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
         elif cut:
             log.amend(iteration, evaluate(iteration, resave=False))
         halt_if_asked()
-        if finished():  # a resumed run that had used its budget: nothing more to collect
-            raise _Finished
-        factories = env_factories(cfg, planner, model_config, round_=iteration)
-        collector = build_collector(cfg, factories, policy)
-        bar = tqdm(total=cfg.total_frames or None, initial=frames, desc=f"finetune {cfg.algo}", unit="frame")
-        t_collect = time.perf_counter()
-        batches = iter(collector)
-        while True:
-            try:
-                batch = next(batches)
-            except StopIteration:
-                break
-            except RuntimeError as err:  # torchrl's word for a worker that died (a group-wide SIGTERM, the OOM killer)
-                if not killed_workers(collector):
-                    raise
-                halt_if_asked()  # the stop the signal asked for, at the last iteration's boundary
-                save_checkpoint(out / "last.pt", payload())
-                raise WorkerDied(f"a collector worker process died (exit codes {killed_workers(collector)}: killed "
-                                 f"by a signal or out of memory); {out / 'last.pt'} holds iteration {iteration}: "
-                                 "continue the run with --resume") from err
-            collect_s = time.perf_counter() - t_collect
-            iteration += 1
-            n_frames = batch.numel()
-            frames += n_frames
-            metrics: dict[str, float] = route_metrics(batch)
-            metrics.update(router_metrics(split, batch))
-            t_update = time.perf_counter()
-            metrics.update(algorithm.update(batch, iteration - 1))
-            if not stop.pending:  # no next batch after a stop (and dead workers would not answer for a minute)
-                collector.update_policy_weights_()
-            update_s = time.perf_counter() - t_update
-            elapsed += collect_s + update_s
-            metrics.update({"charts/SPS": frames / max(elapsed, 1e-9), "charts/collect_fps": n_frames / collect_s,
-                            "charts/collect_s": collect_s, "charts/update_s": update_s, "charts/frames": frames,
-                            "charts/iteration": iteration, "charts/workers": cfg.workers})
-            done = finished()
-            if cfg.eval_benchmark and ((cfg.eval_every and iteration % cfg.eval_every == 0) or done):
-                log.log(iteration, metrics)  # first: a stop in the evaluation keeps the iteration's metrics
-                evaluated = evaluate(iteration)
-                metrics.update(evaluated)
-                log.amend(iteration, evaluated)
-            else:
-                if iteration % cfg.checkpoint_every == 0 or done:
-                    save_checkpoint(out / "last.pt", payload())
-                log.log(iteration, metrics)
-            bar.update(n_frames)
-            bar.set_postfix(ds=f"{metrics['rollout/ds']:.1f}", kl=f"{metrics['losses/approx_kl']:.4f}",
-                            sps=f"{metrics['charts/SPS']:.1f}")
-            if done:
-                break
-            halt_if_asked()
+        if not finished():  # a resumed run that had used its budget only writes its closing files
+            factories = env_factories(cfg, planner, model_config, round_=iteration)
+            collector = build_collector(cfg, factories, policy)
+            bar = tqdm(total=cfg.total_frames or None, initial=frames, desc=f"finetune {cfg.algo}", unit="frame")
             t_collect = time.perf_counter()
-    except _Finished:
-        pass
+            for batch in batches(collector):
+                collect_s = time.perf_counter() - t_collect
+                iteration += 1
+                n_frames = batch.numel()
+                frames += n_frames
+                metrics: dict[str, float] = route_metrics(batch)
+                metrics.update(router_metrics(split, batch))
+                t_update = time.perf_counter()
+                metrics.update(algorithm.update(batch, iteration - 1))
+                if not stop.pending:  # no next batch after a stop (and dead workers would not answer for a minute)
+                    collector.update_policy_weights_()
+                update_s = time.perf_counter() - t_update
+                elapsed += collect_s + update_s
+                metrics.update({"charts/SPS": frames / max(elapsed, 1e-9), "charts/collect_fps": n_frames / collect_s,
+                                "charts/collect_s": collect_s, "charts/update_s": update_s, "charts/frames": frames,
+                                "charts/iteration": iteration, "charts/workers": cfg.workers})
+                done = finished()
+                if cfg.eval_benchmark and ((cfg.eval_every and iteration % cfg.eval_every == 0) or done):
+                    log.log(iteration, metrics)  # first: a stop in the evaluation keeps the iteration's metrics
+                    evaluated = evaluate(iteration)
+                    metrics.update(evaluated)
+                    log.amend(iteration, evaluated)
+                else:
+                    if iteration % cfg.checkpoint_every == 0 or done:
+                        save_checkpoint(out / "last.pt", payload())
+                    log.log(iteration, metrics)
+                bar.update(n_frames)
+                bar.set_postfix(ds=f"{metrics['rollout/ds']:.1f}", kl=f"{metrics['losses/approx_kl']:.4f}",
+                                sps=f"{metrics['charts/SPS']:.1f}")
+                if done:
+                    break
+                halt_if_asked()
+                t_collect = time.perf_counter()
     finally:
         stop.restore()
         if bar is not None:

@@ -448,15 +448,11 @@ def finetune(cfg: FinetuneConfig, out: Path | None = None, algo: str | None = No
                                 "charts/collect_s": collect_s, "charts/update_s": update_s, "charts/frames": frames,
                                 "charts/iteration": iteration, "charts/workers": cfg.workers})
                 done = finished()
+                log.log(iteration, metrics)  # before an evaluation: a stop in it keeps the iteration's metrics
                 if cfg.eval_benchmark and ((cfg.eval_every and iteration % cfg.eval_every == 0) or done):
-                    log.log(iteration, metrics)  # first: a stop in the evaluation keeps the iteration's metrics
-                    evaluated = evaluate(iteration)
-                    metrics.update(evaluated)
-                    log.amend(iteration, evaluated)
-                else:
-                    if iteration % cfg.checkpoint_every == 0 or done:
-                        save_checkpoint(out / "last.pt", payload())
-                    log.log(iteration, metrics)
+                    log.amend(iteration, evaluate(iteration))
+                elif iteration % cfg.checkpoint_every == 0 or done:
+                    save_checkpoint(out / "last.pt", payload())
                 bar.update(n_frames)
                 bar.set_postfix(ds=f"{metrics['rollout/ds']:.1f}", kl=f"{metrics['losses/approx_kl']:.4f}",
                                 sps=f"{metrics['charts/SPS']:.1f}")

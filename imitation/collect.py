@@ -737,7 +737,6 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False, r
             raise WorkerDied(f"{err}; {len(episodes)} of {cfg.episodes} episodes are written and {kept}") from None
         if len(episodes) < cfg.episodes:
             raise Interrupted(f"stopped by {stop.name} after {len(episodes)} of {cfg.episodes} episodes; {kept}")
-        stopped = stop.name  # a signal during the last episodes: the dataset is complete, the stop still stands
     elapsed = time.perf_counter() - t0
     stats = save()
     summary = {
@@ -753,7 +752,8 @@ def collect(cfg: CollectConfig, out: Path | None = None, resume: bool = False, r
           f"{summary['samples_per_s']:.1f} samples/s; dataset {stats['episodes']} episodes, {stats['samples']} "
           f"samples, {stats['bytes'] / 2**20:.1f} MiB, {stats['bytes_per_sample']:.0f} bytes/sample, "
           f"{stats['crashed_routes']}/{stats['routes']} routes crashed -> {root}")
-    if stopped:  # e.g. imitate would otherwise train on with the scheduler's SIGTERM spent
-        raise Interrupted(f"stopped by {stopped} after the last episode; {root} is complete"
+    if stop.pending:  # a signal in the last episodes: the dataset is complete, the stop stands (imitate would
+        # otherwise train on with the scheduler's SIGTERM spent)
+        raise Interrupted(f"stopped by {stop.name} after the last episode; {root} is complete"
                           + (f": continue with {resume_hint}" if resume_hint else ""))
     return summary

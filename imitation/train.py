@@ -489,9 +489,24 @@ class MetricsLog:
             return
         row = {"step": step, **metrics}
         self.rows.append(row)
+        self._store(row, step, metrics)
+
+    def amend(self, step: int, metrics: dict[str, float]) -> None:
+        """Add ``metrics`` to the row of ``step`` logged last (e.g. an evaluation that came after it; a resumed run
+        finishing one), or log them as its row when there is none."""
+        row = next((r for r in reversed(self.rows) if int(float(r["step"])) == step), None)
+        if row is None:  # (also when disabled: no rows)
+            self.log(step, metrics)
+            return
+        row.update(metrics)
+        self._rewrite = True  # an earlier row changed
+        self._store(row, step, metrics)
+
+    def _store(self, row: dict[str, Any], step: int, metrics: dict[str, float]) -> None:
+        """Write ``row`` (the newest, or an amended one) to the CSV and ``metrics`` to TensorBoard."""
         new = [k for k in row if k not in self.columns]
         self.columns += new
-        if new or self._rewrite:  # the header grew or rows were dropped: rewrite; otherwise append one row
+        if new or self._rewrite:  # the header grew or rows changed: rewrite; otherwise append one row
             self._rewrite = False
             with open(self.path, "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=self.columns)
@@ -500,27 +515,6 @@ class MetricsLog:
         else:
             with open(self.path, "a", newline="") as f:
                 csv.DictWriter(f, fieldnames=self.columns).writerow(row)
-        for k, v in metrics.items():
-            if isinstance(v, (int, float)) and math.isfinite(v):
-                self.writer.add_scalar(k, v, step)
-
-    def amend(self, step: int, metrics: dict[str, float]) -> None:
-        """Add ``metrics`` to the row of ``step`` logged last (e.g. an evaluation that came after it; a resumed run
-        finishing one), or log them as its row when there is none."""
-        if not self.enabled:
-            return
-        row = next((r for r in reversed(self.rows) if int(float(r["step"])) == step), None)
-        if row is None:
-            self.log(step, metrics)
-            return
-        row.update(metrics)
-        self.columns += [k for k in metrics if k not in self.columns]
-        self._rewrite = True
-        with open(self.path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.columns)
-            w.writeheader()
-            w.writerows(self.rows)
-        self._rewrite = False
         for k, v in metrics.items():
             if isinstance(v, (int, float)) and math.isfinite(v):
                 self.writer.add_scalar(k, v, step)
@@ -1161,6 +1155,17 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
                                                          centres, scale, dataset.scenario_names, ema,
                                                          averaged=name == "best.pt", observation=observation))
 
+    def validate_keeping_best(into: MetricsLog | None) -> dict:
+        """Validate the weights that drive (the moving average, if any), log to ``into``, keep a better best.pt."""
+        nonlocal best_ade
+        with ema.applied() if ema is not None else nullcontext():
+            val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres, scale, step,
+                                          into, ddp, critical_threshold)
+        if val and val["val/ade"] < best_ade:
+            best_ade = val["val/ade"]
+            save("best.pt")
+        return val
+
     bar = tqdm(total=total_steps, initial=start_step, desc="imitate", unit="step", disable=not ddp.main)
     last_val: dict[str, Any] = {}
     stop = StopRequest().install()  # SIGINT / SIGTERM: finish the step, write last.pt, stop (d2p_rl/signals.py)
@@ -1217,24 +1222,15 @@ def _fit(cfg: ImitateConfig, out: Path, roots: list[Path], resume: bool, init: P
             if step - epoch * batches_per_epoch >= batches_per_epoch:
                 epoch += 1  # the epoch is complete
             if step - (epoch - 1) * batches_per_epoch == batches_per_epoch or step >= total_steps:
-                with ema.applied() if ema is not None else nullcontext():  # the average is what drives
-                    last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
-                                                       scale, step, log, ddp, critical_threshold)
-                if last_val and last_val["val/ade"] < best_ade:
-                    best_ade = last_val["val/ade"]
-                    save("best.pt")
+                last_val = validate_keeping_best(log)
                 save("last.pt")
         if _any_rank(stop.pending, device):  # a signal during the last validation: last.pt is written, stop here
             halt()
         if ddp.main and not last_val and step == start_step > 0:
             # resumed with no step left (stopped in its closing report or evaluation): validate the final weights
-            # again (the numbers of the validation that ended the training) for the summary and the report
-            with ema.applied() if ema is not None else nullcontext():
-                last_val = _validate_and_keep_best(planner, dataset, val_idx, cfg, device, n_experts, centres,
-                                                   scale, step, None, ddp, critical_threshold)
-            if last_val and last_val["val/ade"] < best_ade:  # killed before it kept the last epoch's best
-                best_ade = last_val["val/ade"]
-                save("best.pt")
+            # again (the numbers of the validation that ended the training, logged already) for the summary and
+            # the report, and keep them as best.pt if the run was killed before it did
+            last_val = validate_keeping_best(None)
     finally:
         stop.restore()
         bar.close()

@@ -458,6 +458,21 @@ def test_a_dataset_without_contrast_gap_reads_it_as_zeros(tmp_path):
     assert batch["contrast_waypoints"].shape == (len(ds), S.T_FUTURE, 2)
 
 
+def _sigterm_in_episode(monkeypatch, index: int):
+    """Patch the episode rollout to send this process SIGTERM as episode ``index`` starts; returns the real one."""
+    import signal
+
+    real = collect_module.rollout_episode
+
+    def rollout(cfg, i):
+        if i == index:
+            signal.raise_signal(signal.SIGTERM)
+        return real(cfg, i)
+
+    monkeypatch.setattr(collect_module, "rollout_episode", rollout)
+    return real
+
+
 def test_a_signal_stops_the_collection_after_its_episode_and_the_cli_resumes_it(tmp_path, monkeypatch):
     """SIGTERM while an episode is collected: that episode is finished and written, no other starts, the run
     stops as interrupted saying how to continue, and ``d2p-rl collect --resume --out DIR`` alone (DIR's own
@@ -468,14 +483,7 @@ def test_a_signal_stops_the_collection_after_its_episode_and_the_cli_resumes_it(
 
     cfg = small_config(episodes=4)
     collect(cfg, out=tmp_path / "whole")
-    real = collect_module.rollout_episode
-
-    def signal_in_episode_1(cfg, index):
-        if index == 1:
-            signal.raise_signal(signal.SIGTERM)
-        return real(cfg, index)
-
-    monkeypatch.setattr(collect_module, "rollout_episode", signal_in_episode_1)
+    real = _sigterm_in_episode(monkeypatch, 1)
     before = signal.getsignal(signal.SIGTERM)
     run = tmp_path / "run"
     with pytest.raises(KeyboardInterrupt, match=rf"stopped by SIGTERM after 2 of 4 episodes; {run} holds them: "
@@ -506,17 +514,8 @@ def test_sigterm_to_the_process_group_stops_a_pooled_collection_that_resumes(tmp
 def test_a_signal_in_the_last_episode_still_stops_the_caller(tmp_path, monkeypatch):
     """A stop asked for while the last episode runs: the dataset is complete and summarised, and the stop is not
     swallowed (imitate would otherwise train on with the scheduler's SIGTERM spent)."""
-    import signal
-
     cfg = small_config(episodes=2)
-    real = collect_module.rollout_episode
-
-    def signal_in_episode_1(cfg, index):
-        if index == 1:
-            signal.raise_signal(signal.SIGTERM)
-        return real(cfg, index)
-
-    monkeypatch.setattr(collect_module, "rollout_episode", signal_in_episode_1)
+    _sigterm_in_episode(monkeypatch, 1)
     with pytest.raises(KeyboardInterrupt, match=rf"after the last episode; {tmp_path} is complete: continue with R"):
         collect(cfg, out=tmp_path, resume_hint="R")
     assert [e["index"] for e in load_manifest(tmp_path)["episodes"]] == [0, 1]

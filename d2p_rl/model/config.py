@@ -246,6 +246,10 @@ class LateFusionConfig:
     # vehicle too, and after the latency that drawing lies on and behind the ego; RSU-only object pixels in the
     # box are dropped before the merge (the ego's own detection removed, as late fusion does). [] keeps them.
     self_box: list[float] = field(default_factory=list)
+    # Move each RSU object by its own velocity times the message's age (``rsu_age``) before the merge
+    # (d2p_rl.model.warp.latency_shift): after 600 ms a car at 8 m/s is drawn 4.8 m behind where it is, and
+    # a stale copy beside the ego's own detection of it. Off for checkpoints made before it existed.
+    compensate_latency: bool = False
 
     def __post_init__(self) -> None:
         _choice("LateFusionConfig", "warp_mode", self.warp_mode, LATE_WARP_MODES)

@@ -45,7 +45,7 @@ from d2p_rl.model.layers import output_size
 from d2p_rl.model.motion import MotionNetwork
 from d2p_rl.model.purify import PURIFIERS, NoPurification
 from d2p_rl.model.tokenizer import FlexibleTokenizer, TokenizerOut
-from d2p_rl.model.warp import PoseWarp, nearest_source_index
+from d2p_rl.model.warp import PoseWarp, latency_shift, nearest_source_index
 
 VELOCITY_ZERO = 128.0 / 255.0
 """Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
@@ -282,6 +282,7 @@ class ObjectMerge(nn.Module):
             persistent=False,
         )
         self.n_obj = len(lc.object_channels)
+        self.compensate_latency = lc.compensate_latency
         self.register_buffer("self_mask", self_box_mask(lc.self_box), persistent=False)  # (H, W) or None
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
@@ -289,12 +290,18 @@ class ObjectMerge(nn.Module):
         return rsu_bev.index_select(2, self.rsu_index)  # warped, not convolved
 
     def forward(
-        self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor
+        self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor, age: torch.Tensor
     ) -> torch.Tensor:
         """Ego raster (B, T, C, H, W) uint8 + RSU layers (B_r, T, n, H_r, W_r) uint8 (:meth:`encode`; B_r = B, or
-        1 for one message shared by every vehicle) -> merged ego raster, float (:func:`raster_to_float`)."""
+        1 for one message shared by every vehicle) and the messages' ages (B,) [s] -> merged ego raster, float
+        (:func:`raster_to_float`)."""
         B, T, C, H, W = bev.shape
         Br, _, n, Hr, Wr = road.shape
+        if self.compensate_latency:
+            age = torch.where(valid, age, torch.zeros_like(age))  # (B,) a missing message moves nothing
+            if bool((age > 0).any()):
+                road = latency_shift(road.expand(B, T, n, Hr, Wr), age, self.n_obj, self.src, spaces.VELOCITY_SCALE)
+                Br = B
         index = nearest_source_index(pose, valid, self.src, self.dst)  # (B, H*W), Hr*Wr = nothing there
         flat = F.pad(road.reshape(Br, T * n, Hr * Wr), (0, 1))  # (B_r, T*n, Hr*Wr + 1): a zero pixel last
         flat = flat.expand(B, T * n, Hr * Wr + 1)  # (B, T*n, Hr*Wr + 1): one message shared by all poses
@@ -333,7 +340,7 @@ class LateFusion(nn.Module):
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
-        ego_input = self.merge(obs["bev"], road, valid, pose)  # (B, T, C, H, W)
+        ego_input = self.merge(obs["bev"], road, valid, pose, obs["rsu_age"].reshape(B))  # (B, T, C, H, W)
         ego = self.ego(ego_input)
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
@@ -354,7 +361,7 @@ class PlanningLateFusion(PlanningFusion):
 
     def ego_raster(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures, valid: torch.Tensor,
                    pose: torch.Tensor) -> torch.Tensor:
-        return self.merge(obs["bev"], road[1], valid, pose)
+        return self.merge(obs["bev"], road[1], valid, pose, obs["rsu_age"].reshape(-1))
 
     def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         return road[0]

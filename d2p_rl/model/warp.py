@@ -105,3 +105,37 @@ def nearest_source_index(pose: torch.Tensor, valid: torch.Tensor, src: RasterGri
     inside = (col > -1) & (col < w) & (row > -1) & (row < h) & valid.reshape(B, 1, 1)  # (B, H, W)
     index = torch.where(inside, row * w + col, torch.full_like(row, h * w))  # (B, H, W)
     return index.long().reshape(B, H * W)  # (B, H*W)
+
+
+def latency_shift(layers: torch.Tensor, age: torch.Tensor, n_obj: int, grid: RasterGrid,
+                  velocity_scale: float) -> torch.Tensor:
+    """Object layers moved to where their objects are now: every object pixel of an RSU frame received
+    ``age`` seconds after it was drawn moves by its own velocity times ``age`` (constant-velocity latency
+    compensation, as delay-aware V2X fusion does; CoDriving / V2X-ViT compensate the same delay in features).
+
+    layers: (B, T, n, H, W) uint8, ``n_obj`` object layers (0 / 255) then the (vx, vy) codes
+    ``128 + v * 127 / velocity_scale`` [m/s] in the frame's axes; age: (B,) [s]. Each frame of the history
+    moves by the same ``age`` (every frame was captured that long before the ego frame it stands beside).
+    The pixels of one object share one velocity, so an object moves rigidly by a whole number of pixels;
+    where two objects land on one pixel the object layers keep their max. ``age = 0`` returns the layers.
+    """
+    B, T, n, H, W = layers.shape
+    occupied = layers[:, :, :n_obj].amax(2) > 127  # (B, T, H, W): x / 255 > 0.5
+    b, t, i, j = occupied.nonzero(as_tuple=True)  # (K,) each
+    values = layers[b, t, :, i, j]  # (K, n)
+    v = (values[:, n_obj:].float() - 128.0) * (velocity_scale / 127.0)  # (K, 2) [m/s]
+    dt = age.float().reshape(B)[b]  # (K,) [s]
+    # row = (x_max - x) / res - 0.5 and col = (y_max - y) / res - 0.5: +x is up a row, +y left a column
+    i2 = i - torch.round(v[:, 0] * dt / grid.res).long()  # (K,)
+    j2 = j - torch.round(v[:, 1] * dt / grid.res).long()  # (K,)
+    inside = (i2 >= 0) & (i2 < H) & (j2 >= 0) & (j2 < W)  # (K,): moved out of the window: gone
+    out = layers.clone()
+    out[b, t, :n_obj, i, j] = 0
+    out[b, t, n_obj:, i, j] = 128  # the code of v = 0, as on every pixel without an object
+    b, t, i2, j2, values = b[inside], t[inside], i2[inside], j2[inside], values[inside]
+    flat = ((b * T + t) * H + i2) * W + j2  # (K',) index into (B*T*H*W)
+    obj = out[:, :, :n_obj].permute(0, 1, 3, 4, 2).reshape(B * T * H * W, n_obj)  # (B*T*H*W, n_obj) copy
+    obj = obj.scatter_reduce(0, flat[:, None].expand(-1, n_obj), values[:, :n_obj], reduce="amax")
+    out[:, :, :n_obj] = obj.reshape(B, T, H, W, n_obj).permute(0, 1, 4, 2, 3)  # (B, T, n_obj, H, W)
+    out[b, t, n_obj:, i2, j2] = values[:, n_obj:]
+    return out

@@ -57,7 +57,8 @@ def test_the_label_is_the_newest_frame_the_encoder_read_not_a_second_merge():
     obs = random_observation(3, "cpu", torch.Generator().manual_seed(6))
     out = planner(obs)
     merge, (valid, pose) = planner.fusion.merge, rsu_link(obs)
-    alone = merge(obs["bev"][:, -1:], merge.encode(obs["rsu_bev"][:, -1:]), valid, pose)[:, 0]
+    age = obs["rsu_age"].reshape(-1)
+    alone = merge(obs["bev"][:, -1:], merge.encode(obs["rsu_bev"][:, -1:]), valid, pose, age)[:, 0]
     assert torch.equal(out.ego_frame, alone)
     assert torch.equal(planner.ego_aux_label(out), ego_occupancy_target(alone, planner.ego_aux.index,
                                                                         planner.ego_aux.size))

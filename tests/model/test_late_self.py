@@ -40,8 +40,9 @@ def test_the_rsus_drawing_of_the_ego_is_dropped_and_nothing_else(fusion):
     valid, pose = rsu_link(obs)
     box = clear.self_mask  # (H, W): the overlay's box
     assert box is not None and box[own] and not box[_pixel(spaces.EGO_GRID, 11.5, 1.5)]
-    with_self = plain(obs["bev"], plain.encode(obs["rsu_bev"]), valid, pose)[0, -1, VEHICLES] > 0.5  # (H, W)
-    without = clear(obs["bev"], clear.encode(obs["rsu_bev"]), valid, pose)[0, -1, VEHICLES] > 0.5
+    age = obs["rsu_age"].reshape(-1)
+    with_self = plain(obs["bev"], plain.encode(obs["rsu_bev"]), valid, pose, age)[0, -1, VEHICLES] > 0.5  # (H, W)
+    without = clear(obs["bev"], clear.encode(obs["rsu_bev"]), valid, pose, age)[0, -1, VEHICLES] > 0.5
     assert (with_self & box).sum() > 1  # the drawing of the ego, and the ego's own pixel
     assert (without & box).nonzero().tolist() == [list(own)]
     assert torch.equal(with_self & ~box, without & ~box) and (without & ~box).any()  # the car ahead

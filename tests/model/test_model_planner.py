@@ -182,7 +182,7 @@ def test_d2p_late_merges_an_rsu_only_object_into_the_ego_stream_input():
     valid, pose = rsu_link(obs)
     road = d2p_late.encode_road(obs["rsu_bev"])
     merged = d2p_late.fusion.ego_raster(obs, road, valid, pose)
-    expected = late.fusion.merge(obs["bev"], late.encode_road(obs["rsu_bev"]), valid, pose)
+    expected = late.fusion.merge(obs["bev"], late.encode_road(obs["rsu_bev"]), valid, pose, obs["rsu_age"].reshape(-1))
     torch.testing.assert_close(merged, expected)
     assert not torch.equal(merged, raster_to_float(obs["bev"]))
     assert road[0].shape[1] == d2p_late.cfg.road_motion.out_channels

@@ -100,7 +100,7 @@ def test_the_uint8_merge_equals_the_float_merge_bit_for_bit(names, layout, draw)
         obs = {k: v.movedim(-3, -1).contiguous().movedim(-1, -3) if v.dim() == 5 else v for k, v in obs.items()}
     rsu_bev = obs["rsu_bev"][:1] if layout == "shared" else obs["rsu_bev"]  # one message for every vehicle
     valid, pose = rsu_link(obs)
-    out = merge(obs["bev"], merge.encode(rsu_bev), valid, pose)
+    out = merge(obs["bev"], merge.encode(rsu_bev), valid, pose, obs["rsu_age"].reshape(-1))
     ref = _reference_merge(merge, obs["bev"], rsu_bev, valid, pose)
     assert out.dtype == torch.float32 and out.shape == obs["bev"].shape
     assert torch.equal(out, ref)
@@ -115,7 +115,7 @@ def test_under_autocast_the_merge_is_bf16_and_reads_the_same_pixels():
     obs = random_observation(3, generator=torch.Generator().manual_seed(5))
     valid, pose = rsu_link(obs)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = merge(obs["bev"], merge.encode(obs["rsu_bev"]), valid, pose)
+        out = merge(obs["bev"], merge.encode(obs["rsu_bev"]), valid, pose, obs["rsu_age"].reshape(-1))
     ref = _reference_merge(merge, obs["bev"], obs["rsu_bev"], valid, pose)
     assert out.dtype == torch.bfloat16
     vel = list(merge.vel_index.tolist())

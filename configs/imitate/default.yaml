@@ -11,7 +11,11 @@
 # With the auxiliary ego-occupancy head (configs/model/ego_aux.yaml): the ego tokens must also say where the
 # pedestrians are, so neither init tried (seeds 0, 2) leaves the planner blind to them (results, session 38:
 # seed 2 from 61.69 to 76.40 on `occlusion`, seed 0 80.72 -> 77.92; `single` gets the same head).
-model: [default, d2p_late, ego_aux]
+# With the late merge's latency compensation (configs/model/late_sync.yaml): the RSU's objects are moved by their
+# velocity times the message's age before they are drawn into the ego raster, so a car at 8 m/s is no longer drawn
+# up to 4.8 m behind where it is (results, session 51: D2P - `single` on `occlusion` -0.13 -> +4.70 over seeds 0-2,
+# the routes with a crash between our own planners 81 -> 56).
+model: [default, d2p_late, ego_aux, late_sync]
 data: default
 epochs: 4
 batch_size: 64

@@ -36,6 +36,7 @@ WARP_MODES = ("bilinear", "nearest")
 # bilinearly would smear a 1 m pedestrian into four half-occupied pixels
 LATE_WARP_MODES = ("nearest",)
 ROAD_TOKEN_FUSIONS = ("planning", "planning_late")  # the fusions whose context holds road tokens
+LATE_MERGE_FUSIONS = ("late", "planning_late")  # the fusions that merge the RSU's objects into the ego raster
 OBJECT_CHANNELS = ("vehicles", "vrus")  # object layers (in both rasters) the occupancy heads may predict
 
 
@@ -388,6 +389,13 @@ class PlannerConfig:
                     f"PlannerConfig.late has channel {ch!r}; it must be in both EGO_CHANNELS "
                     f"{spaces.EGO_CHANNELS} and RSU_CHANNELS {spaces.RSU_CHANNELS}"
                 )
+        merge_settings = [k for k, on in (("late.compensate_latency", self.late.compensate_latency),
+                                          ("late.self_box", bool(self.late.self_box))) if on]
+        if merge_settings and self.fusion not in LATE_MERGE_FUSIONS:
+            raise ValueError(
+                f"PlannerConfig.{merge_settings[0]} is a setting of the late merge; fusion = {self.fusion!r} has none "
+                f"(allowed with it: {', '.join(map(repr, LATE_MERGE_FUSIONS))})"
+            )
         if self.road_aux.channels and self.fusion not in ROAD_TOKEN_FUSIONS:
             raise ValueError(
                 f"PlannerConfig.road_aux reads the road tokens; fusion = {self.fusion!r} has none "

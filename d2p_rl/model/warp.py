@@ -117,7 +117,8 @@ def latency_shift(layers: torch.Tensor, age: torch.Tensor, n_obj: int, grid: Ras
     ``128 + v * 127 / velocity_scale`` [m/s] in the frame's axes; age: (B,) [s]. Each frame of the history
     moves by the same ``age`` (every frame was captured that long before the ego frame it stands beside).
     The pixels of one object share one velocity, so an object moves rigidly by a whole number of pixels;
-    where two objects land on one pixel the object layers keep their max. ``age = 0`` returns the layers.
+    where two objects land on one pixel the object layers keep their max and the velocity is the later one's (in
+    row-major order of the source pixels), so the result is deterministic. ``age = 0`` returns the layers.
     """
     B, T, n, H, W = layers.shape
     occupied = layers[:, :, :n_obj].amax(2) > 127  # (B, T, H, W): x / 255 > 0.5
@@ -137,5 +138,9 @@ def latency_shift(layers: torch.Tensor, age: torch.Tensor, n_obj: int, grid: Ras
     obj = out[:, :, :n_obj].permute(0, 1, 3, 4, 2).reshape(B * T * H * W, n_obj)  # (B*T*H*W, n_obj) copy
     obj = obj.scatter_reduce(0, flat[:, None].expand(-1, n_obj), values[:, :n_obj], reduce="amax")
     out[:, :, :n_obj] = obj.reshape(B, T, H, W, n_obj).permute(0, 1, 4, 2, 3)  # (B, T, n_obj, H, W)
-    out[b, t, n_obj:, i2, j2] = values[:, n_obj:]
+    flat, order = torch.sort(flat, stable=True)  # (K',): a velocity pixel written twice would be a race
+    last = torch.ones_like(flat, dtype=torch.bool)
+    last[:-1] = flat[1:] != flat[:-1]  # the last object (in nonzero order) landing on a pixel gives its velocity
+    pick = order[last]
+    out[b[pick], t[pick], n_obj:, i2[pick], j2[pick]] = values[pick, n_obj:]
     return out

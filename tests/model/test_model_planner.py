@@ -18,6 +18,9 @@ VARIANTS = ["default", "single", "late_fusion", "perception_fusion", "d2p_late",
 TWO_STREAM = {"default", "d2p_late", "no_moe", "no_purify", "no_ar"}
 
 
+LATE_MERGE_OVERLAYS = ("late_self", "late_sync")
+
+
 def _tiny(variant: str):
     torch.manual_seed(0)
     return build_planner(load_planner_config("tiny", variant))
@@ -27,6 +30,10 @@ def test_every_named_yaml_loads_and_names_itself():
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
     assert set(VARIANTS + ["paper", "tiny"]) <= set(names)
     for name in names:
+        if name in LATE_MERGE_OVERLAYS:  # settings of the late merge: refused without it (test_latency_shift.py)
+            cfg = load_planner_config("d2p_late", name)
+            assert isinstance(cfg, PlannerConfig) and cfg.name == f"d2p_late+{name}"
+            continue
         cfg = load_planner_config(name)
         assert isinstance(cfg, PlannerConfig) and cfg.name == name
     assert load_planner_config("default") == PlannerConfig()  # default.yaml spells out the dataclass defaults

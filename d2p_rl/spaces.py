@@ -14,6 +14,9 @@ T_HIST = 5  # frames of history in every raster observation (1 s at 5 Hz)
 T_FUTURE = 10  # waypoints in a plan (2 s at 5 Hz)
 POLICY_DT = 0.2  # [s] between policy steps and between waypoints
 VELOCITY_SCALE = 16.0  # [m/s] speed mapped to the full uint8 range of a velocity channel
+VELOCITY_CODE_ZERO = 128  # the uint8 code of v = 0 (and of every pixel without an object)
+VELOCITY_CODE_RANGE = 127  # codes from VELOCITY_CODE_ZERO to +-VELOCITY_SCALE
+OBJECT_HALF = 127  # the largest code at or below 0.5 once divided by 255: a binary pixel above it is set
 
 EGO_CHANNELS = ("drivable", "lane_lines", "route", "vehicles", "vrus", "visibility", "vx", "vy")
 RSU_CHANNELS = ("drivable", "lane_lines", "vehicles", "vrus", "visibility", "vx", "vy", "intents")

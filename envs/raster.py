@@ -73,7 +73,7 @@ Pose = tuple[float, float, float] | np.ndarray
 """A world pose ``(x, y, heading)``: highway-env metres and heading [rad]."""
 
 ON = 255  # value of a set pixel in a binary layer
-VELOCITY_ZERO = 128  # code of 0 m/s in a velocity layer (and of every pixel without an object)
+VELOCITY_ZERO = spaces.VELOCITY_CODE_ZERO  # code of 0 m/s in a velocity layer (and of every pixel without an object)
 
 _DRIVABLE = np.uint8(1)  # bits of the per-grid static code raster
 _LANE_LINE = np.uint8(2)

@@ -13,8 +13,9 @@
 # seed 2 from 61.69 to 76.40 on `occlusion`, seed 0 80.72 -> 77.92; `single` gets the same head).
 # With the late merge's latency compensation (configs/model/late_sync.yaml): the RSU's objects are moved by their
 # velocity times the message's age before they are drawn into the ego raster, so a car at 8 m/s is no longer drawn
-# up to 4.8 m behind where it is (results, session 51: D2P - `single` on `occlusion` -0.13 -> +4.70 over seeds 0-2,
-# the routes with a crash between our own planners 81 -> 56).
+# up to 4.8 m behind where it is (results, session 51, seeds 0-3: D2P - `single` on `occlusion` +1.94 -> +3.57, SE
+# over seeds 3.45 -> 1.24; with - without +1.63 (SE 3.91), within the noise at four seeds; the routes with a crash
+# between our own connected vehicles 118 -> 90; `default` 75.20 -> 77.15).
 model: [default, d2p_late, ego_aux, late_sync]
 data: default
 epochs: 4

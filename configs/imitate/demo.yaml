@@ -1,5 +1,6 @@
 # `make demo`: the default D2P planner for two epochs on the demo dataset, then the default benchmark.
-# The model of default.yaml (D2P + the RSU's objects merged into the ego raster + the ego-occupancy head);
+# The model of default.yaml (D2P + the RSU's objects merged into the ego raster, moved by their velocity times the
+# message's age + the ego-occupancy head);
 # `model=[default]` is the paper's.
 model: [default, d2p_late, ego_aux, late_sync]
 data: demo

@@ -244,12 +244,14 @@ class LateFusionConfig:
     velocity_channels: list[str] = field(default_factory=lambda: ["vx", "vy"])
     warp_mode: str = "nearest"
     # [x_min, x_max, half_width] [m], a box in the ego frame: the RSU draws every car it sees, the receiving
-    # vehicle too, and after the latency that drawing lies on and behind the ego; RSU-only object pixels in the
-    # box are dropped before the merge (the ego's own detection removed, as late fusion does). [] keeps them.
+    # vehicle too, and after the latency that drawing lies on and behind the ego (on it with compensate_latency);
+    # RSU-only object pixels in the box are dropped before the merge (the ego's own detection removed, as late
+    # fusion does). [] keeps them.
     self_box: list[float] = field(default_factory=list)
     # Move each RSU object by its own velocity times the message's age (``rsu_age``) before the merge
     # (d2p_rl.model.warp.latency_shift): after 600 ms a car at 8 m/s is drawn 4.8 m behind where it is, and
-    # a stale copy beside the ego's own detection of it. Off for checkpoints made before it existed.
+    # a stale copy beside the ego's own detection of it. Off for checkpoints made before it existed. Needs
+    # velocity_channels = [vx, vy] (the shift reads them in that order).
     compensate_latency: bool = False
 
     def __post_init__(self) -> None:
@@ -259,6 +261,11 @@ class LateFusionConfig:
             raise ValueError(
                 f"LateFusionConfig.self_box = {list(self.self_box)!r}; give [] or [x_min, x_max, half_width] "
                 "in metres with x_min < x_max and half_width > 0"
+            )
+        if self.compensate_latency and list(self.velocity_channels) != ["vx", "vy"]:
+            raise ValueError(
+                f"LateFusionConfig.compensate_latency moves objects by velocity_channels = "
+                f"{list(self.velocity_channels)!r}; it needs ['vx', 'vy'] in that order"
             )
         if len(self.velocity_channels) != 2:
             raise ValueError(

@@ -49,7 +49,7 @@ from d2p_rl.model.warp import PoseWarp, latency_shift, nearest_source_index
 
 VELOCITY_ZERO = 128.0 / 255.0
 """Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
-HALF = 127
+HALF = spaces.OBJECT_HALF
 """The largest uint8 raster value at or below 0.5 once divided by 255: a pixel holds an object above it."""
 
 RoadFeatures = torch.Tensor | tuple[torch.Tensor, ...]
@@ -253,7 +253,13 @@ class ObjectMerge(nn.Module):
     Object layers merge by max; velocity layers (assumed in the RSU frame's axes, as every raster is in
     its own frame) are rotated into the ego axes and used where the RSU sees an object the ego does not.
     With ``late.self_box`` the RSU's object pixels inside that ego-frame box are dropped first: the RSU draws
-    the receiving vehicle too, and after the latency that drawing lies on and behind it.
+    the receiving vehicle too, and after the latency that drawing lies on and behind it. With
+    ``late.compensate_latency`` every RSU object is first moved by its velocity times the message's age
+    (:func:`~d2p_rl.model.warp.latency_shift`), so that drawing lies on it.
+
+    Every frame of the RSU history is warped with the current ``rsu_pose``, while each ego history frame is drawn
+    at its own step's ego pose: in the older frames the RSU's objects are off by the ego's own motion since then
+    (the observation carries no past poses; only the newest frame is aligned).
 
     The warp is nearest-pixel (a merge copies the RSU's pixels), so it is a gather of the uint8 layers
     (:func:`~d2p_rl.model.warp.nearest_source_index`) and the object merge runs on uint8 before the one float
@@ -300,7 +306,8 @@ class ObjectMerge(nn.Module):
         if self.compensate_latency:
             age = torch.where(valid, age, torch.zeros_like(age))  # (B,) a missing message moves nothing
             if bool((age > 0).any()):
-                road = latency_shift(road.expand(B, T, n, Hr, Wr), age, self.n_obj, self.src, spaces.VELOCITY_SCALE)
+                road = road.expand(B, T, n, Hr, Wr)  # (B, T, n, H_r, W_r): one shared message moves per receiver
+                road = latency_shift(road, age, self.n_obj, self.src, spaces.VELOCITY_SCALE)
                 Br = B
         index = nearest_source_index(pose, valid, self.src, self.dst)  # (B, H*W), Hr*Wr = nothing there
         flat = F.pad(road.reshape(Br, T * n, Hr * Wr), (0, 1))  # (B_r, T*n, Hr*Wr + 1): a zero pixel last

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from d2p_rl import spaces
 from d2p_rl.geometry import RasterGrid
 
 
@@ -114,17 +115,19 @@ def latency_shift(layers: torch.Tensor, age: torch.Tensor, n_obj: int, grid: Ras
     compensation, as delay-aware V2X fusion does; CoDriving / V2X-ViT compensate the same delay in features).
 
     layers: (B, T, n, H, W) uint8, ``n_obj`` object layers (0 / 255) then the (vx, vy) codes
-    ``128 + v * 127 / velocity_scale`` [m/s] in the frame's axes; age: (B,) [s]. Each frame of the history
-    moves by the same ``age`` (every frame was captured that long before the ego frame it stands beside).
+    ``128 + v * 127 / velocity_scale`` [m/s] in the frame's axes (``d2p_rl.spaces``); age: (B,) [s]. Each frame
+    of the history moves by the same ``age``: the env's latency is constant over an episode, so every frame was
+    captured that long before the ego frame it stands beside (a link with jitter would need one age per frame).
     The pixels of one object share one velocity, so an object moves rigidly by a whole number of pixels;
     where two objects land on one pixel the object layers keep their max and the velocity is the later one's (in
     row-major order of the source pixels), so the result is deterministic. ``age = 0`` returns the layers.
     """
     B, T, n, H, W = layers.shape
-    occupied = layers[:, :, :n_obj].amax(2) > 127  # (B, T, H, W): x / 255 > 0.5
+    occupied = layers[:, :, :n_obj].amax(2) > spaces.OBJECT_HALF  # (B, T, H, W): x / 255 > 0.5
     b, t, i, j = occupied.nonzero(as_tuple=True)  # (K,) each
     values = layers[b, t, :, i, j]  # (K, n)
-    v = (values[:, n_obj:].float() - 128.0) * (velocity_scale / 127.0)  # (K, 2) [m/s]
+    v = values[:, n_obj:].float() - spaces.VELOCITY_CODE_ZERO  # (K, 2) codes
+    v = v * (velocity_scale / spaces.VELOCITY_CODE_RANGE)  # (K, 2) [m/s]
     dt = age.float().reshape(B)[b]  # (K,) [s]
     # row = (x_max - x) / res - 0.5 and col = (y_max - y) / res - 0.5: +x is up a row, +y left a column
     i2 = i - torch.round(v[:, 0] * dt / grid.res).long()  # (K,)
@@ -132,15 +135,15 @@ def latency_shift(layers: torch.Tensor, age: torch.Tensor, n_obj: int, grid: Ras
     inside = (i2 >= 0) & (i2 < H) & (j2 >= 0) & (j2 < W)  # (K,): moved out of the window: gone
     out = layers.clone()
     out[b, t, :n_obj, i, j] = 0
-    out[b, t, n_obj:, i, j] = 128  # the code of v = 0, as on every pixel without an object
+    out[b, t, n_obj:, i, j] = spaces.VELOCITY_CODE_ZERO  # v = 0, as on every pixel without an object
     b, t, i2, j2, values = b[inside], t[inside], i2[inside], j2[inside], values[inside]
     flat = ((b * T + t) * H + i2) * W + j2  # (K',) index into (B*T*H*W)
     obj = out[:, :, :n_obj].permute(0, 1, 3, 4, 2).reshape(B * T * H * W, n_obj)  # (B*T*H*W, n_obj) copy
-    obj = obj.scatter_reduce(0, flat[:, None].expand(-1, n_obj), values[:, :n_obj], reduce="amax")
+    obj = obj.scatter_reduce(0, flat[:, None].expand(-1, n_obj), values[:, :n_obj], reduce="amax")  # (B*T*H*W, n_obj)
     out[:, :, :n_obj] = obj.reshape(B, T, H, W, n_obj).permute(0, 1, 4, 2, 3)  # (B, T, n_obj, H, W)
     flat, order = torch.sort(flat, stable=True)  # (K',): a velocity pixel written twice would be a race
-    last = torch.ones_like(flat, dtype=torch.bool)
+    last = torch.ones_like(flat, dtype=torch.bool)  # (K',)
     last[:-1] = flat[1:] != flat[:-1]  # the last object (in nonzero order) landing on a pixel gives its velocity
-    pick = order[last]
+    pick = order[last]  # (K'',) one source per target pixel
     out[b[pick], t[pick], n_obj:, i2[pick], j2[pick]] = values[pick, n_obj:]
     return out

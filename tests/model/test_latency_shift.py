@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from d2p_rl import spaces
+from d2p_rl.config import merge_config, to_dict
 from d2p_rl.envs import POLICIES, parallel_env
 from d2p_rl.envs.raster import encode_velocity
 from d2p_rl.model import build_planner, load_planner_config
@@ -28,22 +29,26 @@ def _empty(B: int = 1, T: int = 2) -> torch.Tensor:
     return layers
 
 
-def _draw(layers: torch.Tensor, b: int, rows: slice, cols: slice, v: tuple[float, float], layer: int = 0) -> None:
-    layers[b, :, layer, rows, cols] = 255
+def _draw(layers: torch.Tensor, b: int, rows: slice, cols: slice, v: tuple[float, float], layer: int = 0,
+          t: int | slice = slice(None)) -> None:
+    layers[b, t, layer, rows, cols] = 255
     code = encode_velocity(np.array(v))
-    layers[b, :, 2, rows, cols], layers[b, :, 3, rows, cols] = int(code[0]), int(code[1])
+    layers[b, t, 2, rows, cols], layers[b, t, 3, rows, cols] = int(code[0]), int(code[1])
 
 
 @pytest.mark.parametrize("v, shift", [((10.0, 0.0), (-6, 0)), ((0.0, -5.0), (0, 3)), ((-4.0, 4.0), (2, -2))])
 def test_an_object_moves_rigidly_by_its_velocity_times_the_age(v, shift):
     """x forward is up a row and y left is left a column (``RasterGrid``); the velocity codes move with the
-    object and its old pixels are empty, every frame of the history alike."""
+    object and its old pixels are empty; each frame of the history moves by its own drawn velocity (frame 0 holds
+    the object standing)."""
     layers = _empty()
-    _draw(layers, 0, slice(30, 32), slice(20, 24), v)
+    _draw(layers, 0, slice(30, 32), slice(20, 24), (0.0, 0.0), t=0)
+    _draw(layers, 0, slice(30, 32), slice(20, 24), v, t=1)
     out = latency_shift(layers, torch.tensor([0.6]), 2, GRID, SCALE)
     expected = _empty()
     dr, dc = shift
-    _draw(expected, 0, slice(30 + dr, 32 + dr), slice(20 + dc, 24 + dc), v)
+    _draw(expected, 0, slice(30, 32), slice(20, 24), (0.0, 0.0), t=0)
+    _draw(expected, 0, slice(30 + dr, 32 + dr), slice(20 + dc, 24 + dc), v, t=1)
     assert torch.equal(out, expected)
 
 
@@ -65,19 +70,28 @@ def test_an_object_that_leaves_the_window_is_gone_and_objects_landing_together_k
     _draw(layers, 0, slice(50, 51), slice(30, 31), (5.0, 0.0))  # a car moving 3 rows up ...
     _draw(layers, 0, slice(47, 48), slice(30, 31), (0.0, 0.0), layer=1)  # ... onto a standing pedestrian
     out = latency_shift(layers, torch.tensor([0.6]), 2, GRID, SCALE)
-    assert out[0, :, 0].nonzero()[:, 1:].unique(dim=0).tolist() == [[47, 30]]  # only the car that stayed in
-    assert out[0, :, 1].nonzero()[:, 1:].unique(dim=0).tolist() == [[47, 30]]  # the pedestrian kept under it
+    expected = _empty()
+    _draw(expected, 0, slice(47, 48), slice(30, 31), (5.0, 0.0))  # only the car that stayed in, its velocity ...
+    expected[0, :, 1, 47, 30] = 255  # ... over the pedestrian, kept under it
+    assert torch.equal(out, expected)
 
 
 def test_many_objects_landing_together_give_one_deterministic_result():
-    """Dense random layers (about half the pixels hold an object, so most land on one another): repeated calls,
-    on several threads, agree bit for bit."""
+    """Dense random layers (about half the pixels hold an object, so most land on one another): repeated calls on
+    two threads agree bit for bit and with one thread (fc95483's plain ``index_put`` of the velocities left the
+    winner of a pixel to the threads; this does not always catch that, the expected tensors above pin the winner)."""
     obs = random_observation(8, generator=torch.Generator().manual_seed(3))
     layers, age = obs["rsu_bev"][:, :, LATE], obs["rsu_age"].reshape(8)
-    first = latency_shift(layers, age, 2, GRID, SCALE)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        first = latency_shift(layers, age, 2, GRID, SCALE)
+        torch.set_num_threads(2)
+        for _ in range(5):
+            assert torch.equal(latency_shift(layers, age, 2, GRID, SCALE), first)
+    finally:
+        torch.set_num_threads(threads)
     assert not torch.equal(first, layers)
-    for _ in range(5):
-        assert torch.equal(latency_shift(layers, age, 2, GRID, SCALE), first)
 
 
 def _merge(compensate: bool):
@@ -88,8 +102,8 @@ def _merge(compensate: bool):
 
 
 def test_the_compensated_merge_merges_the_shifted_layers():
-    """With ``compensate_latency`` the merge equals the plain merge of the shifted layers; a missing message and
-    a fresh one are merged as without it; one message shared by every vehicle equals per-vehicle copies."""
+    """With ``compensate_latency`` the merge equals the plain merge of the shifted layers; a fresh message (age 0)
+    is merged as without it; one message shared by every vehicle equals per-vehicle copies of it."""
     on, off = _merge(True), _merge(False)
     B = 4
     obs = random_observation(B, generator=torch.Generator().manual_seed(1))
@@ -104,18 +118,39 @@ def test_the_compensated_merge_merges_the_shifted_layers():
     plain = off(obs["bev"], road, valid, pose, age)
     assert torch.equal(out[[1, 3]], plain[[1, 3]]) and not torch.equal(out[0], plain[0])
     shared = on(obs["bev"], road[:1], valid, pose, age)
-    assert torch.equal(shared, on(obs["bev"], road[:1].expand_as(road), valid, pose, age))
+    assert torch.equal(shared, on(obs["bev"], road[:1].repeat(B, 1, 1, 1, 1), valid, pose, age))
 
 
 def test_old_configs_do_not_compensate_and_a_fusion_without_the_merge_refuses_it():
     """A checkpoint's model_config from before the switch lacks it and must rebuild the merge it was trained
     with; the recipe's model composes it on; a planner without the late merge would ignore it, so it is refused."""
     assert PlannerConfig().late.compensate_latency is False
-    assert _merge(False).compensate_latency is False
+    old = to_dict(load_planner_config("default", "d2p_late", "ego_aux"))
+    del old["late"]["compensate_latency"]  # a model_config saved before the switch existed
+    assert merge_config(PlannerConfig, old).late.compensate_latency is False
+    with pytest.raises(ValueError, match=r"compensate_latency.*\['vx', 'vy'\]"):
+        load_planner_config("d2p_late", "late_sync", overrides=["late.velocity_channels=[vy,vx]"])
     assert load_planner_config("default", "d2p_late", "ego_aux", "late_sync").late.compensate_latency is True
     for names in (("single", "late_sync"), ("late_sync",), ("single", "late_self")):
         with pytest.raises(ValueError, match=r"late\.(compensate_latency|self_box).*fusion = '(none|planning)'"):
             load_planner_config("tiny", *names)
+
+
+def test_the_recipes_planner_trains_under_autocast():
+    """The recipe's model (tiny size) with compensation: a bf16 forward and backward give finite gradients, and
+    the ego stream read the shifted objects (its input differs from the uncompensated planner's)."""
+    torch.manual_seed(0)
+    planner = build_planner(load_planner_config("tiny", "d2p_late", "ego_aux", "late_sync"))
+    torch.manual_seed(0)
+    plain = build_planner(load_planner_config("tiny", "d2p_late", "ego_aux"))
+    obs = random_observation(3, generator=torch.Generator().manual_seed(4), rsu_valid=1.0)
+    obs["rsu_age"] = torch.full((3, 1), 0.6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, ref = planner(obs), plain(obs)
+    out.waypoints.float().abs().mean().backward()
+    grads = [p.grad for p in planner.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert not torch.equal(out.ego_frame, ref.ego_frame)
 
 
 def test_a_late_frame_compensated_is_closer_to_the_rsus_frame_of_now():

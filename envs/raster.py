@@ -86,13 +86,14 @@ def encode_velocity(v: np.ndarray | float) -> np.ndarray:
     Codes saturate at 1 and 255 (``+-spaces.VELOCITY_SCALE``), so the encoding is symmetric around 128;
     one code step is ``VELOCITY_SCALE / 127`` m/s.
     """
-    code = np.rint(VELOCITY_ZERO + np.asarray(v, dtype=np.float64) * (127.0 / spaces.VELOCITY_SCALE))
+    per_mps = spaces.VELOCITY_CODE_RANGE / spaces.VELOCITY_SCALE  # codes per m/s
+    code = np.rint(VELOCITY_ZERO + np.asarray(v, dtype=np.float64) * per_mps)
     return np.clip(code, 1, 255).astype(np.uint8)
 
 
 def decode_velocity(code: np.ndarray | int) -> np.ndarray:
     """Inverse of :func:`encode_velocity` (exact up to one quantisation step, inside the range)."""
-    return (np.asarray(code, dtype=np.float64) - VELOCITY_ZERO) * (spaces.VELOCITY_SCALE / 127.0)
+    return (np.asarray(code, dtype=np.float64) - VELOCITY_ZERO) * (spaces.VELOCITY_SCALE / spaces.VELOCITY_CODE_RANGE)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -47,7 +47,7 @@ from d2p_rl.model.purify import PURIFIERS, NoPurification
 from d2p_rl.model.tokenizer import FlexibleTokenizer, TokenizerOut
 from d2p_rl.model.warp import PoseWarp, latency_shift, nearest_source_index
 
-VELOCITY_ZERO = 128.0 / 255.0
+VELOCITY_ZERO = spaces.VELOCITY_CODE_ZERO / 255.0
 """Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
 HALF = spaces.OBJECT_HALF
 """The largest uint8 raster value at or below 0.5 once divided by 255: a pixel holds an object above it."""
@@ -307,7 +307,7 @@ class ObjectMerge(nn.Module):
             age = torch.where(valid, age, torch.zeros_like(age))  # (B,) a missing message moves nothing
             if bool((age > 0).any()):
                 road = road.expand(B, T, n, Hr, Wr)  # (B, T, n, H_r, W_r): one shared message moves per receiver
-                road = latency_shift(road, age, self.n_obj, self.src, spaces.VELOCITY_SCALE)
+                road = latency_shift(road, age, self.n_obj, self.src)
                 Br = B
         index = nearest_source_index(pose, valid, self.src, self.dst)  # (B, H*W), Hr*Wr = nothing there
         flat = F.pad(road.reshape(Br, T * n, Hr * Wr), (0, 1))  # (B_r, T*n, Hr*Wr + 1): a zero pixel last

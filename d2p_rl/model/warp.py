@@ -109,7 +109,7 @@ def nearest_source_index(pose: torch.Tensor, valid: torch.Tensor, src: RasterGri
 
 
 def latency_shift(layers: torch.Tensor, age: torch.Tensor, n_obj: int, grid: RasterGrid,
-                  velocity_scale: float) -> torch.Tensor:
+                  velocity_scale: float = spaces.VELOCITY_SCALE) -> torch.Tensor:
     """Object layers moved to where their objects are now: every object pixel of an RSU frame received
     ``age`` seconds after it was drawn moves by its own velocity times ``age`` (constant-velocity latency
     compensation, as delay-aware V2X fusion does; CoDriving / V2X-ViT compensate the same delay in features).

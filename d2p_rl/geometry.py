@@ -58,6 +58,20 @@ def relative_pose(target: tuple[float, float, float], frame: tuple[float, float,
     return np.array([xy[0], xy[1], float(heading_to_frame_yaw(target[2], frame[2]))])
 
 
+def poses_in_frame(poses: np.ndarray, frames: np.ndarray | tuple[float, float, float]) -> np.ndarray:
+    """World poses ``(..., N, 3)`` (x, y, heading) as ``(x, y, yaw)`` in the frame of world pose ``frames``
+    ``(..., 3)``: :func:`relative_pose` for many poses and frames at once (a vehicle's past poses in its current
+    frame: the ``ego_motion`` observation, which the env and the dataset loader both compute here, so bit for bit
+    alike; the cosines run on contiguous arrays, which numpy computes alike at every length)."""
+    p = np.asarray(poses, dtype=np.float64)
+    f = np.asarray(frames, dtype=np.float64)
+    h = np.ascontiguousarray(f[..., 2]).reshape(f.shape[:-1])  # (...,)
+    c, s = np.cos(h)[..., None], np.sin(h)[..., None]  # (..., 1)
+    dx, dy = p[..., 0] - f[..., 0:1], p[..., 1] - f[..., 1:2]  # (..., N)
+    yaw = wrap_angle(-(p[..., 2] - f[..., 2:3]))  # (..., N)
+    return np.stack([dx * c + dy * s, dx * s - dy * c, yaw], axis=-1)  # (..., N, 3)
+
+
 def vector_to_frame(vec: np.ndarray, frame_heading: float) -> np.ndarray:
     """Rotate world vectors ``(..., 2)`` (e.g. velocities) into a frame's axes."""
     c, s = math.cos(frame_heading), math.sin(frame_heading)

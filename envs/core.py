@@ -41,7 +41,7 @@ from d2p_rl.envs.world import (
     exit_for,
     pose_of,
 )
-from d2p_rl.geometry import frame_to_world, relative_pose, world_to_frame
+from d2p_rl.geometry import frame_to_world, poses_in_frame, relative_pose, world_to_frame
 
 RSU_POSE = (0.0, 0.0, -np.pi / 2)  # world pose of the RSU: at the centre, its frame's forward is screen-up
 WAYPOINT_LIMIT = 60.0  # [m] bound of the waypoint action space (far beyond 2 s at any reachable speed)
@@ -65,6 +65,8 @@ def vehicle_observation_space() -> gspaces.Dict:
         "rsu_bev": gspaces.Box(0, 255, rsu_shape, np.uint8),
         "rsu_pose": gspaces.Box(np.array([-inf, -inf, -np.pi], np.float32) * 1,
                                 np.array([inf, inf, np.pi], np.float32), (3,), np.float32),
+        "ego_motion": gspaces.Box(np.tile(np.array([-inf, -inf, -np.pi], np.float32), (T, 1)),
+                                  np.tile(np.array([inf, inf, np.pi], np.float32), (T, 1)), (T, 3), np.float32),
         "rsu_valid": gspaces.Box(0.0, 1.0, (1,), np.float32),
         "rsu_age": gspaces.Box(0.0, inf, (1,), np.float32),
         "target": gspaces.Box(-inf, inf, (2,), np.float32),
@@ -97,6 +99,7 @@ class _Vehicle:
     score: RouteScore
     follower: WaypointFollower
     history: deque
+    poses: deque  # (x, y, heading) world poses of the history frames, oldest first
     plan: np.ndarray | None = None
     plan_world: np.ndarray | None = None  # (T_FUTURE + 1, 2) the position it planned from, then its waypoints
     prev_ds: float = 0.0
@@ -273,7 +276,8 @@ class V2XParallelEnv(ParallelEnv):
             follower = WaypointFollower(self.follower_config, world.sim_dt)
             band = self.rasterizer.prepare_route(route.polyline,
                                                  value=route_value(net, route.junction_lane, cfg.route_priority))
-            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST))
+            self.vehicles[name] = _Vehicle(name, ego, route, band, score, follower, deque(maxlen=S.T_HIST),
+                                           deque(maxlen=S.T_HIST))
         for car in spec.parked:
             world.add_parked(car.position, car.heading)
         self._pending_cars = sorted(spec.cars, key=lambda c: c.time)
@@ -399,6 +403,7 @@ class V2XParallelEnv(ParallelEnv):
             self.rsu_history.append(rsu_frame)
             for a in live:
                 self.vehicles[a].history.append(frames[a])
+                self.vehicles[a].poses.append(pose_of(self.vehicles[a].ego))
         with self._timed("channel"):
             self.channel.broadcast(self.step_count, rsu_frame, mask, copies)
             for a in live:
@@ -453,6 +458,7 @@ class V2XParallelEnv(ParallelEnv):
                 "bev": np.stack(v.history),
                 "rsu_bev": self.channel.stacked(a),
                 "rsu_pose": self.channel.noisy_pose(relative_pose(RSU_POSE, pose)),
+                "ego_motion": poses_in_frame(np.stack(v.poses), pose).astype(np.float32),
                 "rsu_valid": np.array([valid], np.float32),
                 "rsu_age": np.array([self.channel.age * valid], np.float32),
                 "target": world_to_frame(target_world, pose).astype(np.float32),

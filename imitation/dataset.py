@@ -18,7 +18,9 @@ On-disk format (``FORMAT_VERSION``)::
 ``frames`` stores only what is new at each step; histories are rebuilt here at load time exactly as
 the env builds them (``_perceive(first=True)`` in ``d2p_rl.envs.core``): the ego history repeats the
 episode's first frame for ``t - k < 0``, the RSU history holds what was delivered at each step, zeros
-before the first step.
+before the first step. ``ego_motion`` (the vehicle's history poses in its current frame) is computed from the
+``pose`` rows of the same history (:func:`d2p_rl.geometry.poses_in_frame`, as the env computes it), so every
+dataset has it.
 
 ==================  =========  ==========  =========================================================
 frames key          dtype      shape       meaning
@@ -85,6 +87,7 @@ from torch.utils.data import Dataset
 
 from d2p_rl import spaces as S
 from d2p_rl.envs.scoring import STATUS
+from d2p_rl.geometry import poses_in_frame
 
 FORMAT = "d2p-rl/expert-demonstrations"
 FORMAT_VERSION = 1
@@ -295,7 +298,8 @@ class ExpertDataset(Dataset):
         hist_t = torch.from_numpy(hist)
         rsu = frames["rsu_bev"][hist_t]
         rsu[torch.from_numpy(before)] = 0
-        item = {"bev": frames["bev"][hist_t], "rsu_bev": rsu}
+        item = {"bev": frames["bev"][hist_t], "rsu_bev": rsu,
+                "ego_motion": ego_motion(frames["pose"][hist_t], frames["pose"][row])}
         for key in FLOAT_KEYS:
             item[key] = frames[key][row].clone().to(torch.float32)  # a copy: the maps are writable
         for key in LABEL_KEYS:
@@ -418,6 +422,12 @@ def sample_meta(dataset: ExpertDataset | ConcatExpertDataset, idx: torch.Tensor)
             "route_id": dataset.route_ids[idx], "step": dataset._step[idx]}
 
 
+def ego_motion(history: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """The ``ego_motion`` observation (..., T, 3) float32 from the world ``pose`` rows of a history (..., T, 3) and
+    of the current frame (..., 3): what the env returns for the same poses, bit for bit."""
+    return torch.from_numpy(poses_in_frame(history.numpy(), current.numpy()).astype(np.float32))
+
+
 def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: torch.Tensor,
                   rows: torch.Tensor) -> dict[str, torch.Tensor]:
     """The observation and label tensors of a batch from in-RAM frames (:func:`load_frames`): ``hist`` /
@@ -429,6 +439,8 @@ def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: to
         rows_hwc = mem[key].movedim(1, -1)  # (N, H, W, C), contiguous in RAM (:func:`_frame_store`)
         picked = rows_hwc.index_select(0, h.reshape(-1)).view(B, T, *rows_hwc.shape[1:])  # (B, T, H, W, C)
         out[key] = picked.movedim(-1, 2)  # (B, T, C, H, W), channels-last in memory
+    poses = mem["pose"].index_select(0, hist.reshape(-1)).view(B, T, 3)  # (B, T, 3) world
+    out["ego_motion"] = ego_motion(poses, mem["pose"].index_select(0, rows))  # (B, T, 3)
     for key in FLOAT_KEYS:
         out[key] = mem[key].index_select(0, rows).to(torch.float32)
     for key in LABEL_KEYS:

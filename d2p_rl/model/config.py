@@ -253,6 +253,11 @@ class LateFusionConfig:
     # a stale copy beside the ego's own detection of it. Off for checkpoints made before it existed. Needs
     # velocity_channels = [vx, vy] (the shift reads them in that order).
     compensate_latency: bool = False
+    # Warp each RSU history frame with the RSU's pose in the ego frame of that frame's step (``rsu_pose`` composed
+    # with the ``ego_motion`` observation), not the current one: each ego history frame is drawn at its own step's
+    # pose, so with the current pose the RSU's objects in the oldest frame (0.8 s back) are off by the ego's motion
+    # since then, up to 8 m at 10 m/s. Off for checkpoints made before it existed.
+    align_history: bool = False
 
     def __post_init__(self) -> None:
         _choice("LateFusionConfig", "warp_mode", self.warp_mode, LATE_WARP_MODES)
@@ -397,6 +402,7 @@ class PlannerConfig:
                     f"{spaces.EGO_CHANNELS} and RSU_CHANNELS {spaces.RSU_CHANNELS}"
                 )
         merge_settings = [k for k, on in (("late.compensate_latency", self.late.compensate_latency),
+                                          ("late.align_history", self.late.align_history),
                                           ("late.self_box", bool(self.late.self_box))) if on]
         if merge_settings and self.fusion not in LATE_MERGE_FUSIONS:
             raise ValueError(

@@ -45,7 +45,7 @@ from d2p_rl.model.layers import output_size
 from d2p_rl.model.motion import MotionNetwork
 from d2p_rl.model.purify import PURIFIERS, NoPurification
 from d2p_rl.model.tokenizer import FlexibleTokenizer, TokenizerOut
-from d2p_rl.model.warp import PoseWarp, latency_shift, nearest_source_index
+from d2p_rl.model.warp import PoseWarp, latency_shift, nearest_source_index, pose_in_frame
 
 VELOCITY_ZERO = spaces.VELOCITY_CODE_ZERO / 255.0
 """Float value of v = 0 in a velocity layer (``d2p_rl.spaces``: v is stored as 128 + v * 127 / scale)."""
@@ -257,9 +257,10 @@ class ObjectMerge(nn.Module):
     ``late.compensate_latency`` every RSU object is first moved by its velocity times the message's age
     (:func:`~d2p_rl.model.warp.latency_shift`), so that drawing lies on it.
 
-    Every frame of the RSU history is warped with the current ``rsu_pose``, while each ego history frame is drawn
-    at its own step's ego pose: in the older frames the RSU's objects are off by the ego's own motion since then
-    (the observation carries no past poses; only the newest frame is aligned).
+    Each ego history frame is drawn at its own step's ego pose. By default every frame of the RSU history is warped
+    with the current ``rsu_pose``, so in the older frames the RSU's objects are off by the ego's own motion since
+    then; with ``late.align_history`` frame k is warped with the RSU's pose in the ego frame of its step
+    (``rsu_pose`` composed with ``ego_motion[:, k]``, :func:`~d2p_rl.model.warp.pose_in_frame`).
 
     The warp is nearest-pixel (a merge copies the RSU's pixels), so it is a gather of the uint8 layers
     (:func:`~d2p_rl.model.warp.nearest_source_index`) and the object merge runs on uint8 before the one float
@@ -289,17 +290,25 @@ class ObjectMerge(nn.Module):
         )
         self.n_obj = len(lc.object_channels)
         self.compensate_latency = lc.compensate_latency
+        self.align_history = lc.align_history
         self.register_buffer("self_mask", self_box_mask(lc.self_box), persistent=False)  # (H, W) or None
+
+    def motion_of(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
+        """The ``ego_motion`` observation (B, T, 3) where the merge reads it (``late.align_history``), else None
+        (observations from before the key existed still run the plain merge)."""
+        return obs["ego_motion"] if self.align_history else None
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers (B_r, T, n, H, W), uint8."""
         return rsu_bev.index_select(2, self.rsu_index)  # warped, not convolved
 
     def forward(
-        self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor, age: torch.Tensor
+        self, bev: torch.Tensor, road: torch.Tensor, valid: torch.Tensor, pose: torch.Tensor, age: torch.Tensor,
+        motion: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Ego raster (B, T, C, H, W) uint8 + RSU layers (B_r, T, n, H_r, W_r) uint8 (:meth:`encode`; B_r = B, or
-        1 for one message shared by every vehicle) and the messages' ages (B,) [s] -> merged ego raster, float
+        1 for one message shared by every vehicle), the messages' ages (B,) [s] and the ego's history poses in its
+        current frame (B, T, 3) (``ego_motion``; read with ``late.align_history`` only) -> merged ego raster, float
         (:func:`raster_to_float`)."""
         B, T, C, H, W = bev.shape
         Br, _, n, Hr, Wr = road.shape
@@ -309,10 +318,20 @@ class ObjectMerge(nn.Module):
                 road = road.expand(B, T, n, Hr, Wr)  # (B, T, n, H_r, W_r): one shared message moves per receiver
                 road = latency_shift(road, age, self.n_obj, self.src)
                 Br = B
-        index = nearest_source_index(pose, valid, self.src, self.dst)  # (B, H*W), Hr*Wr = nothing there
-        flat = F.pad(road.reshape(Br, T * n, Hr * Wr), (0, 1))  # (B_r, T*n, Hr*Wr + 1): a zero pixel last
-        flat = flat.expand(B, T * n, Hr * Wr + 1)  # (B, T*n, Hr*Wr + 1): one message shared by all poses
-        warped = flat.gather(2, index[:, None].expand(B, T * n, H * W)).reshape(B, T, n, H, W)  # uint8
+        flat = F.pad(road.reshape(Br, T, n, Hr * Wr), (0, 1))  # (B_r, T, n, Hr*Wr + 1): a zero pixel last
+        flat = flat.expand(B, T, n, Hr * Wr + 1)  # one message shared by all poses
+        if self.align_history:
+            if motion is None:
+                raise ValueError("late.align_history warps each RSU history frame by the ego's motion: pass the "
+                                 "ego_motion observation (B, T, 3)")
+            frame_pose = pose_in_frame(pose[:, None].expand(B, T, 3), motion)  # (B, T, 3) RSU in each frame's ego
+            index = nearest_source_index(frame_pose.reshape(B * T, 3), valid.repeat_interleave(T), self.src,
+                                         self.dst).view(B, T, 1, H * W)  # (B, T, 1, H*W)
+            yaw = frame_pose[..., 2]  # (B, T)
+        else:
+            index = nearest_source_index(pose, valid, self.src, self.dst).view(B, 1, 1, H * W)  # (B, 1, 1, H*W)
+            yaw = pose[:, 2:3].expand(B, T)  # (B, T)
+        warped = flat.gather(3, index.expand(B, T, n, H * W)).reshape(B, T, n, H, W)  # uint8
         obj_r = warped[:, :, : self.n_obj]  # (B, T, n_obj, H, W)
         if self.self_mask is not None:  # the RSU's drawing of the ego itself
             obj_r = obj_r.masked_fill(self.self_mask, 0)
@@ -322,7 +341,7 @@ class ObjectMerge(nn.Module):
         merged = raster_to_float(objects)  # (B, T, C, H, W)
         b, t, i, j = rsu_only.nonzero(as_tuple=True)  # (K,) each: the RSU-only object pixels
         vel_r = raster_to_float(warped[b, t, self.n_obj :, i, j], channels_last=False) - VELOCITY_ZERO  # (K, 2)
-        c, s = torch.cos(pose[:, 2])[b], torch.sin(pose[:, 2])[b]  # (K,)
+        c, s = torch.cos(yaw)[b, t], torch.sin(yaw)[b, t]  # (K,)
         vx = c * vel_r[:, 0] - s * vel_r[:, 1]  # (K,): RSU axes -> ego axes
         vy = s * vel_r[:, 0] + c * vel_r[:, 1]  # (K,)
         vel = torch.stack([vx, vy], dim=1) + VELOCITY_ZERO  # (K, 2)
@@ -347,7 +366,8 @@ class LateFusion(nn.Module):
     def forward(self, obs: Mapping[str, torch.Tensor], road: torch.Tensor) -> StreamTokens:
         B = obs["bev"].shape[0]
         valid, pose = rsu_link(obs)
-        ego_input = self.merge(obs["bev"], road, valid, pose, obs["rsu_age"].reshape(B))  # (B, T, C, H, W)
+        ego_input = self.merge(obs["bev"], road, valid, pose, obs["rsu_age"].reshape(B),
+                               self.merge.motion_of(obs))  # (B, T, C, H, W)
         ego = self.ego(ego_input)
         logits, experts = _router({"ego": ego})
         mask = torch.ones(B, self.n_tokens, dtype=torch.bool, device=ego.tokens.device)
@@ -368,7 +388,8 @@ class PlanningLateFusion(PlanningFusion):
 
     def ego_raster(self, obs: Mapping[str, torch.Tensor], road: RoadFeatures, valid: torch.Tensor,
                    pose: torch.Tensor) -> torch.Tensor:
-        return self.merge(obs["bev"], road[1], valid, pose, obs["rsu_age"].reshape(-1))
+        return self.merge(obs["bev"], road[1], valid, pose, obs["rsu_age"].reshape(-1),
+                          self.merge.motion_of(obs))
 
     def road_motion_of(self, road: RoadFeatures) -> torch.Tensor:
         return road[0]

@@ -63,6 +63,16 @@ def pose_to_theta(pose: torch.Tensor, src: RasterGrid, dst: RasterGrid) -> torch
     return theta[:, :2].to(pose.dtype).reshape(B, 2, 3)  # (B, 2, 3)
 
 
+def pose_in_frame(pose: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """(..., 3) the pose of frame A in frame G, from ``pose`` (..., 3) = A's (x, y, yaw) in a frame O and ``frame``
+    (..., 3) = G's in O: p_G = R(yaw_G)^T (p_O - t_G). The RSU's pose in the ego frame of an older history frame
+    is ``pose_in_frame(rsu_pose, ego_motion[:, k])``. The yaw is not wrapped (it is read through cos and sin), so a
+    zero ``frame`` returns ``pose`` unchanged, bit for bit."""
+    c, s = torch.cos(frame[..., 2]), torch.sin(frame[..., 2])  # (...,)
+    dx, dy = pose[..., 0] - frame[..., 0], pose[..., 1] - frame[..., 1]  # (...,)
+    return torch.stack([c * dx + s * dy, c * dy - s * dx, pose[..., 2] - frame[..., 2]], dim=-1)  # (..., 3)
+
+
 def sampling_grid(pose: torch.Tensor, src: RasterGrid, dst: RasterGrid, size: tuple[int, int]) -> torch.Tensor:
     """(B, H, W, 2) ``grid_sample`` grid (``align_corners=False``): for each cell of a ``size`` map spanning the
     dst grid, where it lies in the src map's normalised coordinates, given the (B, 3) poses."""

@@ -18,7 +18,7 @@ VARIANTS = ["default", "single", "late_fusion", "perception_fusion", "d2p_late",
 TWO_STREAM = {"default", "d2p_late", "no_moe", "no_purify", "no_ar"}
 
 
-LATE_MERGE_OVERLAYS = ("late_self", "late_sync")
+LATE_MERGE_OVERLAYS = ("late_self", "late_sync", "late_align")
 
 
 def _tiny(variant: str):

@@ -61,7 +61,7 @@ def relative_pose(target: tuple[float, float, float], frame: tuple[float, float,
 def poses_in_frame(poses: np.ndarray, frames: np.ndarray | tuple[float, float, float]) -> np.ndarray:
     """World poses ``(..., N, 3)`` (x, y, heading) as ``(x, y, yaw)`` in the frame of world pose ``frames``
     ``(..., 3)``: :func:`relative_pose` for many poses and frames at once (a vehicle's past poses in its current
-    frame: the ``ego_motion`` observation, which the env and the dataset loader both compute here, so bit for bit
+    frame: the ``past_poses`` observation, which the env and the dataset loader both compute here, so bit for bit
     alike; the cosines run on contiguous arrays, which numpy computes alike at every length)."""
     p = np.asarray(poses, dtype=np.float64)
     f = np.asarray(frames, dtype=np.float64)

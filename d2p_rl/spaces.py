@@ -37,8 +37,10 @@ COMMANDS = ("left", "straight", "right")  # one-hot order of the `command` obser
 #   bev       uint8   [T, len(EGO_CHANNELS), *EGO_GRID.shape]   oldest frame first, current last
 #   rsu_bev   uint8   [T, len(RSU_CHANNELS), *RSU_GRID.shape]   RSU frames as received, in the RSU frame
 #   rsu_pose  float32 [3]  RSU frame's (x [m], y [m], yaw [rad]) in the ego frame, with pose noise
-#   ego_motion float32 [T, 3]  the vehicle's own pose at each history frame in its current frame (x [m], y [m],
-#                              yaw [rad]; odometry, exact), oldest first; the last row is (0, 0, 0)
+#   past_poses float32 [T, 3]  the vehicle's own pose at each history frame in its current frame (x [m], y [m],
+#                              yaw [rad]), oldest first: odometry, without the pose noise of rsu_pose; the last row
+#                              is (0, 0, 0), and rows before the episode's first step repeat its pose (the history
+#                              repeats the first frame), so all rows are zero at the first step
 #   rsu_valid float32 [1]  1 when the newest rsu_bev frame was received, else 0
 #   rsu_age   float32 [1]  [s] age of the newest rsu_bev frame at delivery (0 when not valid)
 #   target    float32 [2]  route target point in the ego frame [m]
@@ -49,4 +51,4 @@ COMMANDS = ("left", "straight", "right")  # one-hot order of the `command` obser
 # RSU action: float32 [G, G] in [0, 1], G = RSU_MASK_GRID; cells >= 0.5 are transmitted.
 RSU_MASK_GRID = 8
 
-VEHICLE_OBS_KEYS = ("bev", "rsu_bev", "rsu_pose", "ego_motion", "rsu_valid", "rsu_age", "target", "command", "speed")
+VEHICLE_OBS_KEYS = ("bev", "rsu_bev", "rsu_pose", "past_poses", "rsu_valid", "rsu_age", "target", "command", "speed")

@@ -60,7 +60,7 @@ def example_observation(batch: int = 1) -> dict[str, torch.Tensor]:
         "bev": torch.zeros(batch, T, len(S.EGO_CHANNELS), *S.EGO_GRID.shape, dtype=torch.uint8),
         "rsu_bev": torch.zeros(batch, T, len(S.RSU_CHANNELS), *S.RSU_GRID.shape, dtype=torch.uint8),
         "rsu_pose": torch.zeros(batch, 3),
-        "ego_motion": torch.zeros(batch, T, 3),
+        "past_poses": torch.zeros(batch, T, 3),
         "rsu_valid": torch.ones(batch, 1),
         "rsu_age": torch.zeros(batch, 1),
         "target": torch.zeros(batch, 2),

@@ -18,7 +18,7 @@ On-disk format (``FORMAT_VERSION``)::
 ``frames`` stores only what is new at each step; histories are rebuilt here at load time exactly as
 the env builds them (``_perceive(first=True)`` in ``d2p_rl.envs.core``): the ego history repeats the
 episode's first frame for ``t - k < 0``, the RSU history holds what was delivered at each step, zeros
-before the first step. ``ego_motion`` (the vehicle's history poses in its current frame) is computed from the
+before the first step. ``past_poses`` (the vehicle's history poses in its current frame) is computed from the
 ``pose`` rows of the same history (:func:`d2p_rl.geometry.poses_in_frame`, as the env computes it), so every
 dataset has it.
 
@@ -33,7 +33,9 @@ rsu_age             float32    [1]         [s]
 target              float32    [2]         [m], ego frame
 command             uint8      [3]         one-hot over ``d2p_rl.spaces.COMMANDS``
 speed               float32    [1]         [m/s]
-pose                float64    [3]         privileged world pose (x, y, heading) at t, for diagnostics
+pose                float64    [3]         world pose (x, y, heading) at t: the ``past_poses`` observation is
+                                           rebuilt from it (relative poses only: odometry); the absolute pose
+                                           is privileged, for diagnostics
 vehicle             int8       []          index i of ``vehicle_i``
 step                int16      []          policy step t
 waypoints           float32    [10, 2]     label (``labels: plan``, the default): the expert's plan from the
@@ -299,7 +301,7 @@ class ExpertDataset(Dataset):
         rsu = frames["rsu_bev"][hist_t]
         rsu[torch.from_numpy(before)] = 0
         item = {"bev": frames["bev"][hist_t], "rsu_bev": rsu,
-                "ego_motion": ego_motion(frames["pose"][hist_t], frames["pose"][row])}
+                "past_poses": past_poses(frames["pose"][hist_t], frames["pose"][row])}
         for key in FLOAT_KEYS:
             item[key] = frames[key][row].clone().to(torch.float32)  # a copy: the maps are writable
         for key in LABEL_KEYS:
@@ -422,8 +424,8 @@ def sample_meta(dataset: ExpertDataset | ConcatExpertDataset, idx: torch.Tensor)
             "route_id": dataset.route_ids[idx], "step": dataset._step[idx]}
 
 
-def ego_motion(history: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
-    """The ``ego_motion`` observation (..., T, 3) float32 from the world ``pose`` rows of a history (..., T, 3) and
+def past_poses(history: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """The ``past_poses`` observation (..., T, 3) float32 from the world ``pose`` rows of a history (..., T, 3) and
     of the current frame (..., 3): what the env returns for the same poses, bit for bit."""
     return torch.from_numpy(poses_in_frame(history.numpy(), current.numpy()).astype(np.float32))
 
@@ -440,7 +442,7 @@ def gather_frames(mem: dict[str, torch.Tensor], hist: torch.Tensor, rsu_hist: to
         picked = rows_hwc.index_select(0, h.reshape(-1)).view(B, T, *rows_hwc.shape[1:])  # (B, T, H, W, C)
         out[key] = picked.movedim(-1, 2)  # (B, T, C, H, W), channels-last in memory
     poses = mem["pose"].index_select(0, hist.reshape(-1)).view(B, T, 3)  # (B, T, 3) world
-    out["ego_motion"] = ego_motion(poses, mem["pose"].index_select(0, rows))  # (B, T, 3)
+    out["past_poses"] = past_poses(poses, mem["pose"].index_select(0, rows))  # (B, T, 3)
     for key in FLOAT_KEYS:
         out[key] = mem[key].index_select(0, rows).to(torch.float32)
     for key in LABEL_KEYS:

@@ -254,7 +254,7 @@ class LateFusionConfig:
     # velocity_channels = [vx, vy] (the shift reads them in that order).
     compensate_latency: bool = False
     # Warp each RSU history frame with the RSU's pose in the ego frame of that frame's step (``rsu_pose`` composed
-    # with the ``ego_motion`` observation), not the current one: each ego history frame is drawn at its own step's
+    # with the ``past_poses`` observation), not the current one: each ego history frame is drawn at its own step's
     # pose, so with the current pose the RSU's objects in the oldest frame (0.8 s back) are off by the ego's motion
     # since then, up to 8 m at 10 m/s. Off for checkpoints made before it existed.
     align_history: bool = False

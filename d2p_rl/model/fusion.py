@@ -260,7 +260,7 @@ class ObjectMerge(nn.Module):
     Each ego history frame is drawn at its own step's ego pose. By default every frame of the RSU history is warped
     with the current ``rsu_pose``, so in the older frames the RSU's objects are off by the ego's own motion since
     then; with ``late.align_history`` frame k is warped with the RSU's pose in the ego frame of its step
-    (``rsu_pose`` composed with ``ego_motion[:, k]``, :func:`~d2p_rl.model.warp.pose_in_frame`).
+    (``rsu_pose`` composed with ``past_poses[:, k]``, :func:`~d2p_rl.model.warp.pose_in_frame`).
 
     The warp is nearest-pixel (a merge copies the RSU's pixels), so it is a gather of the uint8 layers
     (:func:`~d2p_rl.model.warp.nearest_source_index`) and the object merge runs on uint8 before the one float
@@ -294,9 +294,15 @@ class ObjectMerge(nn.Module):
         self.register_buffer("self_mask", self_box_mask(lc.self_box), persistent=False)  # (H, W) or None
 
     def motion_of(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
-        """The ``ego_motion`` observation (B, T, 3) where the merge reads it (``late.align_history``), else None
+        """The ``past_poses`` observation (B, T, 3) where the merge reads it (``late.align_history``), else None
         (observations from before the key existed still run the plain merge)."""
-        return obs["ego_motion"] if self.align_history else None
+        if not self.align_history:
+            return None
+        if "past_poses" not in obs:
+            raise ValueError("late.align_history warps each RSU history frame by the ego's motion: the observation "
+                             f"has no 'past_poses' (keys: {', '.join(sorted(obs.keys()))}); the env returns it and "
+                             "the dataset loader rebuilds it (d2p_rl.spaces.VEHICLE_OBS_KEYS)")
+        return obs["past_poses"]
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers (B_r, T, n, H, W), uint8."""
@@ -308,7 +314,7 @@ class ObjectMerge(nn.Module):
     ) -> torch.Tensor:
         """Ego raster (B, T, C, H, W) uint8 + RSU layers (B_r, T, n, H_r, W_r) uint8 (:meth:`encode`; B_r = B, or
         1 for one message shared by every vehicle), the messages' ages (B,) [s] and the ego's history poses in its
-        current frame (B, T, 3) (``ego_motion``; read with ``late.align_history`` only) -> merged ego raster, float
+        current frame (B, T, 3) (``past_poses``; read with ``late.align_history`` only) -> merged ego raster, float
         (:func:`raster_to_float`)."""
         B, T, C, H, W = bev.shape
         Br, _, n, Hr, Wr = road.shape
@@ -323,7 +329,7 @@ class ObjectMerge(nn.Module):
         if self.align_history:
             if motion is None:
                 raise ValueError("late.align_history warps each RSU history frame by the ego's motion: pass the "
-                                 "ego_motion observation (B, T, 3)")
+                                 "past_poses observation (B, T, 3)")
             frame_pose = pose_in_frame(pose[:, None].expand(B, T, 3), motion)  # (B, T, 3) RSU in each frame's ego
             index = nearest_source_index(frame_pose.reshape(B * T, 3), valid.repeat_interleave(T), self.src,
                                          self.dst).view(B, T, 1, H * W)  # (B, T, 1, H*W)

@@ -66,7 +66,7 @@ def pose_to_theta(pose: torch.Tensor, src: RasterGrid, dst: RasterGrid) -> torch
 def pose_in_frame(pose: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
     """(..., 3) the pose of frame A in frame G, from ``pose`` (..., 3) = A's (x, y, yaw) in a frame O and ``frame``
     (..., 3) = G's in O: p_G = R(yaw_G)^T (p_O - t_G). The RSU's pose in the ego frame of an older history frame
-    is ``pose_in_frame(rsu_pose, ego_motion[:, k])``. The yaw is not wrapped (it is read through cos and sin), so a
+    is ``pose_in_frame(rsu_pose, past_poses[:, k])``. The yaw is not wrapped (it is read through cos and sin), so a
     zero ``frame`` returns ``pose`` unchanged, bit for bit."""
     c, s = torch.cos(frame[..., 2]), torch.sin(frame[..., 2])  # (...,)
     dx, dy = pose[..., 0] - frame[..., 0], pose[..., 1] - frame[..., 1]  # (...,)

@@ -16,7 +16,12 @@
 # up to 4.8 m behind where it is (results, session 51, seeds 0-3: D2P - `single` on `occlusion` +1.94 -> +3.57, SE
 # over seeds 3.45 -> 1.24; with - without +1.63 (SE 3.91), within the noise at four seeds; the routes with a crash
 # between our own connected vehicles 118 -> 90; `default` 75.20 -> 77.15).
-model: [default, d2p_late, ego_aux, late_sync]
+# With the late merge's history alignment (configs/model/late_align.yaml): each RSU history frame is warped into the
+# ego frame of its own step (`rsu_pose` composed with the `past_poses` observation), as each ego history frame is
+# drawn; before, the RSU's objects in the oldest frame (0.8 s back) lay off by the ego's motion since then (results,
+# session 52, seeds 0-3 on the same data: D2P - `single` on `occlusion` +3.57 -> +6.20, SE over seeds 2.33; with -
+# without +2.63 (SE 3.00), within the noise at four seeds; `default` 77.15 -> 76.48; a training step 1.15x).
+model: [default, d2p_late, ego_aux, late_sync, late_align]
 data: default
 epochs: 4
 batch_size: 64

@@ -1,8 +1,8 @@
 # `make demo`: the default D2P planner for two epochs on the demo dataset, then the default benchmark.
 # The model of default.yaml (D2P + the RSU's objects merged into the ego raster, moved by their velocity times the
-# message's age + the ego-occupancy head);
+# message's age, each history frame warped at its own step's pose + the ego-occupancy head);
 # `model=[default]` is the paper's.
-model: [default, d2p_late, ego_aux, late_sync]
+model: [default, d2p_late, ego_aux, late_sync, late_align]
 data: demo
 epochs: 2
 batch_size: 64

@@ -682,7 +682,7 @@ def test_single_baseline_is_trained_exactly_like_the_default():
     """configs/imitate/single.yaml repeats default.yaml (the loader has no inheritance): only the model differs."""
     default, single = (to_dict(load_config(ImitateConfig, "imitate", name)) for name in ("default", "single"))
     assert single.pop("model") == ["default", "single", "ego_aux"]
-    assert default.pop("model") == ["default", "d2p_late", "ego_aux", "late_sync"]
+    assert default.pop("model") == ["default", "d2p_late", "ego_aux", "late_sync", "late_align"]
     assert single == default
 
 

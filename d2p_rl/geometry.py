@@ -47,7 +47,7 @@ def frame_to_world(points: np.ndarray, pose: np.ndarray | tuple[float, float, fl
     return np.stack([wx, wy], axis=-1)
 
 
-def heading_to_frame_yaw(heading: np.ndarray | float, frame_heading: float) -> np.ndarray | float:
+def heading_to_frame_yaw(heading: np.ndarray | float, frame_heading: np.ndarray | float) -> np.ndarray | float:
     """World heading -> yaw in a frame (counter-clockwise on screen, 0 = frame forward)."""
     return wrap_angle(-(np.asarray(heading) - frame_heading))
 
@@ -68,7 +68,7 @@ def poses_in_frame(poses: np.ndarray, frames: np.ndarray | tuple[float, float, f
     h = np.ascontiguousarray(f[..., 2]).reshape(f.shape[:-1])  # (...,)
     c, s = np.cos(h)[..., None], np.sin(h)[..., None]  # (..., 1)
     dx, dy = p[..., 0] - f[..., 0:1], p[..., 1] - f[..., 1:2]  # (..., N)
-    yaw = wrap_angle(-(p[..., 2] - f[..., 2:3]))  # (..., N)
+    yaw = heading_to_frame_yaw(p[..., 2], f[..., 2:3])  # (..., N)
     return np.stack([dx * c + dy * s, dx * s - dy * c, yaw], axis=-1)  # (..., N, 3)
 
 

@@ -60,13 +60,12 @@ def vehicle_observation_space() -> gspaces.Dict:
     ego_shape = (T, len(S.EGO_CHANNELS), *S.EGO_GRID.shape)
     rsu_shape = (T, len(S.RSU_CHANNELS), *S.RSU_GRID.shape)
     inf = np.float32(np.inf)
+    pose_low, pose_high = np.array([-inf, -inf, -np.pi], np.float32), np.array([inf, inf, np.pi], np.float32)
     return gspaces.Dict({
         "bev": gspaces.Box(0, 255, ego_shape, np.uint8),
         "rsu_bev": gspaces.Box(0, 255, rsu_shape, np.uint8),
-        "rsu_pose": gspaces.Box(np.array([-inf, -inf, -np.pi], np.float32) * 1,
-                                np.array([inf, inf, np.pi], np.float32), (3,), np.float32),
-        "past_poses": gspaces.Box(np.tile(np.array([-inf, -inf, -np.pi], np.float32), (T, 1)),
-                                  np.tile(np.array([inf, inf, np.pi], np.float32), (T, 1)), (T, 3), np.float32),
+        "rsu_pose": gspaces.Box(pose_low, pose_high, (3,), np.float32),
+        "past_poses": gspaces.Box(np.tile(pose_low, (T, 1)), np.tile(pose_high, (T, 1)), (T, 3), np.float32),
         "rsu_valid": gspaces.Box(0.0, 1.0, (1,), np.float32),
         "rsu_age": gspaces.Box(0.0, inf, (1,), np.float32),
         "target": gspaces.Box(-inf, inf, (2,), np.float32),

@@ -113,8 +113,8 @@ def random_observation(
     # the past poses behind the vehicle at its speed, with some drift; the current one is (0, 0, 0)
     back = torch.arange(T - 1, -1, -1, dtype=torch.float32) * spaces.POLICY_DT  # (T,) [s] before now
     drift = torch.randn(batch, T, 3, generator=g) * torch.tensor([0.2, 0.2, 0.05]) * back[:, None]  # (B, T, 3)
-    obs["past_poses"] = drift + torch.stack([-obs["speed"] * back, 0 * back.expand(batch, T),
-                                             0 * back.expand(batch, T)], dim=-1)  # (B, T, 3)
+    drift[..., 0] -= obs["speed"] * back  # (B, T): driven straight back at its speed
+    obs["past_poses"] = drift  # (B, T, 3)
     obs["bev"] = obs["bev"].to(torch.uint8)
     obs["rsu_bev"] = obs["rsu_bev"].to(torch.uint8)
     return {k: v.to(device) for k, v in obs.items()}

@@ -295,14 +295,9 @@ class ObjectMerge(nn.Module):
 
     def motion_of(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
         """The ``past_poses`` observation (B, T, 3) where the merge reads it (``late.align_history``), else None
-        (observations from before the key existed still run the plain merge)."""
-        if not self.align_history:
-            return None
-        if "past_poses" not in obs:
-            raise ValueError("late.align_history warps each RSU history frame by the ego's motion: the observation "
-                             f"has no 'past_poses' (keys: {', '.join(sorted(obs.keys()))}); the env returns it and "
-                             "the dataset loader rebuilds it (d2p_rl.spaces.VEHICLE_OBS_KEYS)")
-        return obs["past_poses"]
+        (observations from before the key existed still run the plain merge; with the switch on, :meth:`forward`
+        refuses them)."""
+        return obs["past_poses"] if self.align_history and "past_poses" in obs else None  # forward says if missing
 
     def encode(self, rsu_bev: torch.Tensor) -> torch.Tensor:
         """RSU rasters (B_r, T, C, H, W) uint8 -> the object + velocity layers (B_r, T, n, H, W), uint8."""
@@ -326,17 +321,17 @@ class ObjectMerge(nn.Module):
                 Br = B
         flat = F.pad(road.reshape(Br, T, n, Hr * Wr), (0, 1))  # (B_r, T, n, Hr*Wr + 1): a zero pixel last
         flat = flat.expand(B, T, n, Hr * Wr + 1)  # one message shared by all poses
+        frame_pose = pose[:, None]  # (B, 1, 3): every history frame at the current pose
         if self.align_history:
             if motion is None:
-                raise ValueError("late.align_history warps each RSU history frame by the ego's motion: pass the "
-                                 "past_poses observation (B, T, 3)")
-            frame_pose = pose_in_frame(pose[:, None].expand(B, T, 3), motion)  # (B, T, 3) RSU in each frame's ego
-            index = nearest_source_index(frame_pose.reshape(B * T, 3), valid.repeat_interleave(T), self.src,
-                                         self.dst).view(B, T, 1, H * W)  # (B, T, 1, H*W)
-            yaw = frame_pose[..., 2]  # (B, T)
-        else:
-            index = nearest_source_index(pose, valid, self.src, self.dst).view(B, 1, 1, H * W)  # (B, 1, 1, H*W)
-            yaw = pose[:, 2:3].expand(B, T)  # (B, T)
+                raise ValueError("late.align_history warps each RSU history frame by the ego's motion: the observation "
+                                 "has no 'past_poses' (B, T, 3); the env returns it and the dataset loader rebuilds "
+                                 "it (d2p_rl.spaces.VEHICLE_OBS_KEYS)")
+            frame_pose = pose_in_frame(frame_pose, motion)  # (B, T, 3): the RSU in each frame's ego frame
+        P = frame_pose.shape[1]  # poses per sample: 1, or T aligned
+        index = nearest_source_index(frame_pose.reshape(B * P, 3), valid.repeat_interleave(P), self.src,
+                                     self.dst).view(B, P, 1, H * W)  # (B, P, 1, H*W), Hr*Wr = nothing there
+        yaw = frame_pose[..., 2].expand(B, T)  # (B, T)
         warped = flat.gather(3, index.expand(B, T, n, H * W)).reshape(B, T, n, H, W)  # uint8
         obj_r = warped[:, :, : self.n_obj]  # (B, T, n_obj, H, W)
         if self.self_mask is not None:  # the RSU's drawing of the ego itself

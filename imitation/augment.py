@@ -7,7 +7,8 @@ optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws 
 - RSU dropout (``ImitateConfig.rsu_dropout``): the sample loses its whole road stream (``rsu_valid := 0``),
   so the ego stream must drive on its own.
 - Ego blackout (``ImitateConfig.ego_blackout``, :func:`black_out`): inside the RSU's window the vehicle's own
-  raster loses every road user and its visibility, as if that region were occluded, while the road stream
+  raster loses every road user and its visibility, as if that region were occluded (in each history frame the
+  window at that frame's pose, :func:`frame_footprints`: the vehicle has moved since), while the road stream
   keeps them, so the planner must read those road users from the road stream. Without it the two streams
   agree almost everywhere in the data (the roadside view adds something in ~6 % of the samples,
   ``collect contrast=expert_ego``) and the planner learns to drive from the ego stream alone: an RSU cut
@@ -56,7 +57,7 @@ from d2p_rl import spaces as S
 from d2p_rl.config import check_range
 from d2p_rl.envs.raster import VELOCITY_ZERO
 from d2p_rl.geometry import RasterGrid, wrap_angle
-from d2p_rl.model.warp import pose_to_theta
+from d2p_rl.model.warp import pose_in_frame, pose_to_theta
 
 RSU_DROPOUT_STREAM = 0x52535544  # the random streams of augment_mask, one per augmentation
 EGO_BLACKOUT_STREAM = 0x45474F42
@@ -98,20 +99,31 @@ def zero_where(x: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
 
 
 def footprint(pose: torch.Tensor, src: RasterGrid = S.RSU_GRID, dst: RasterGrid = S.EGO_GRID) -> torch.Tensor:
-    """(B, H, W) bool: the cells of the ``dst`` grid whose centres lie inside the ``src`` window, for ``pose``
-    (B, 3) the src frame's (x, y, yaw) in the dst frame (``rsu_pose``; the convention of
+    """(..., H, W) bool: the cells of the ``dst`` grid whose centres lie inside the ``src`` window, for ``pose``
+    (..., 3) the src frame's (x, y, yaw) in the dst frame (``rsu_pose``; the convention of
     :mod:`d2p_rl.model.warp`)."""
-    B = pose.shape[0]
-    theta = pose_to_theta(pose.float(), src, dst)  # (B, 2, 3)
-    grid = F.affine_grid(theta, [B, 1, dst.height, dst.width], align_corners=False)  # (B, H, W, 2) in src coords
-    return (grid.abs() <= 1.0).all(-1)  # (B, H, W)
+    lead = pose.shape[:-1]
+    flat = pose.reshape(-1, 3).float()  # (N, 3)
+    theta = pose_to_theta(flat, src, dst)  # (N, 2, 3)
+    grid = F.affine_grid(theta, [flat.shape[0], 1, dst.height, dst.width], align_corners=False)  # (N, H, W, 2)
+    return (grid.abs() <= 1.0).all(-1).reshape(*lead, dst.height, dst.width)  # (..., H, W)
+
+
+def frame_footprints(rsu_pose: torch.Tensor, past_poses: torch.Tensor) -> torch.Tensor:
+    """(B, T, H, W) bool: the RSU window in each ego history frame. Frame k of the ego raster is drawn at the
+    vehicle's pose k steps back (``past_poses[:, k]``, (B, T, 3) in the current frame), so the window it shares
+    with the static RSU is ``footprint`` of the RSU's pose in that frame; the current frame's is
+    ``footprint(rsu_pose)`` (its row of ``past_poses`` is 0)."""
+    return footprint(pose_in_frame(rsu_pose[:, None], past_poses))  # (B, T, H, W)
 
 
 def black_out(bev: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
-    """Ego rasters (B, T, C, H, W) uint8 with ``region`` (B, H, W) bool made occluded in every frame: object
-    layers 0, velocity layers "no object", visibility 0; the static layers (drivable area, lanes, route) stay.
-    Returns a new tensor."""
-    hide = region[:, None, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, 1, C, H, W)
+    """Ego rasters (B, T, C, H, W) uint8 with ``region`` made occluded: (B, H, W) bool in every frame, or
+    (B, T, H, W) per frame. Object layers 0, velocity layers "no object", visibility 0; the static layers
+    (drivable area, lanes, route) stay. Returns a new tensor."""
+    if region.dim() == 3:
+        region = region[:, None]  # (B, 1, H, W)
+    hide = region[:, :, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, T or 1, C, H, W)
     return torch.where(hide, _FILL.to(bev.device)[:, None, None], bev)  # (B, T, C, H, W)
 
 
@@ -169,7 +181,8 @@ def _polar(grid: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
 def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, cfg: ShadowConfig,
                    grid: RasterGrid = S.EGO_GRID) -> torch.Tensor:
     """(B, H, W) bool: for each sample with a finite ``pick`` (B,) in [0, 1), the shadow of one of the road users
-    its rasters ``bev`` (B, T, C, H, W) show inside ``window`` (B, H, W) bool (the RSU footprint); False everywhere
+    its rasters ``bev`` (B, T, C, H, W) show inside ``window``, the RSU footprint: (B, H, W) bool for every frame,
+    or (B, T, H, W) per frame (:func:`frame_footprints`); False everywhere
     for the others and where no road user qualifies. The candidates, in raster order of their first cell, each
     weigh 1, or ``cfg.vru_weight`` if they hold a ``vrus`` pixel; ``pick`` chooses the one whose share of the
     cumulative weight it falls in (with equal weights: candidate ``floor(pick * n_candidates)``).
@@ -188,8 +201,10 @@ def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, 
         return torch.from_numpy(out).to(bev.device)
     sel = torch.from_numpy(rows).to(bev.device)
     layers = [bev.select(2, S.EGO_CHANNELS.index(c)).index_select(0, sel) for c in OBJECT_CHANNELS]  # (b, T, H, W)
-    trails = torch.stack(layers, 1).amax(2) > 0  # (b, 2, H, W) object pixels of any frame, per object layer
-    trails = (trails & window.to(bev.device).index_select(0, sel)[:, None]).cpu().numpy()
+    win = window.to(bev.device).index_select(0, sel)  # (b, H, W) or (b, T, H, W)
+    win = win[:, None, None] if win.dim() == 3 else win[:, None]  # (b, 1, 1 or T, H, W)
+    # object pixels inside the window, of any frame, per object layer: (b, 2, H, W)
+    trails = ((torch.stack(layers, 1) > 0) & win).any(2).cpu().numpy()
     occ, vru = trails.any(1), trails[:, OBJECT_CHANNELS.index("vrus")]  # (b, H, W) the trails; those of VRUs
     d = cfg.trail_dilation  # d 8-connected dilations = a (2d + 1)^2 square, within each sample
     joined = ndimage.maximum_filter(occ, size=(1, 2 * d + 1, 2 * d + 1), mode="constant", cval=0) if d else occ

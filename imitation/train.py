@@ -62,7 +62,7 @@ from d2p_rl.imitation.augment import (
     augment_pick,
     black_out,
     erase_kind,
-    footprint,
+    frame_footprints,
     shadow_regions,
     shows_kind,
     zero_where,
@@ -588,13 +588,16 @@ class Objective(nn.Module):
             erased = counterfactual.to(shown.device) & batch["cf_valid"][:, 0] & shown  # (B,)
             obs["bev"] = erase_kind(obs["bev"], S.EGO_CHANNELS, kind, erased)  # (B, T, C, H, W)
             obs["rsu_bev"] = erase_kind(obs["rsu_bev"], S.RSU_CHANNELS, kind, erased)  # (B, T, C', H', W')
+        if ego_blackout is not None or shadow_pick is not None:
+            # the RSU window in each history frame (drawn at the vehicle's pose of its step): (B, T, H, W)
+            window = frame_footprints(rsu_pose, obs["past_poses"])
         if ego_blackout is not None:
             hit = ego_blackout.to(rsu_ok.device) & rsu_ok  # (B,)
-            obs["bev"] = black_out(obs["bev"], footprint(rsu_pose) & hit[:, None, None])
+            obs["bev"] = black_out(obs["bev"], window & hit[:, None, None, None])
         shadowed = None
         if shadow_pick is not None:
             pick = shadow_pick.to(rsu_ok.device).masked_fill(~rsu_ok, float("nan"))  # (B,)
-            region = shadow_regions(obs["bev"], footprint(rsu_pose), pick, self.shadow)  # (B, H, W)
+            region = shadow_regions(obs["bev"], window, pick, self.shadow)  # (B, H, W)
             obs["bev"] = black_out(obs["bev"], region)
             shadowed = region.flatten(1).any(1).float().mean()
         if speed_drop is not None:

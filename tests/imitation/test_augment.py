@@ -19,6 +19,7 @@ from d2p_rl.imitation.augment import (
     augment_pick,
     black_out,
     footprint,
+    frame_footprints,
     shadow_regions,
 )
 from d2p_rl.imitation.dataset import ExpertDataset, collate
@@ -63,6 +64,49 @@ def test_footprint_equals_where_the_rsu_warp_reads_inside_its_window():
     assert (fp != expected).float().mean() < 1e-3  # cells exactly on the window edge may round either way
 
 
+def _forward_motion(B: int, step: float) -> torch.Tensor:
+    """(B, T, 3) ``past_poses`` of a vehicle driving straight ahead ``step`` metres per history frame: frame k's
+    pose lies (T - 1 - k) steps behind the current one."""
+    back = torch.arange(S.T_HIST - 1, -1, -1, dtype=torch.float32) * step  # (T,) [m]
+    return torch.stack([-back, torch.zeros_like(back), torch.zeros_like(back)], -1).expand(B, -1, -1)
+
+
+def test_frame_footprints_follow_the_vehicle_back_through_its_history():
+    """The RSU at the ego origin: its window covers rows r >= 5 of the current frame (x <= 32 m). In a frame drawn
+    6 m further back along the road the RSU lies at x = 6 m there, so its window (x in [-26, 38] m) covers the whole
+    ego raster; the current frame's is ``footprint(rsu_pose)``."""
+    past = _forward_motion(2, 1.5)  # frame 0 drawn 6 m back, frame 3 1.5 m back
+    fp = frame_footprints(torch.zeros(2, 3), past)  # (B, T, H, W)
+    assert fp.shape == (2, S.T_HIST, *S.EGO_GRID.shape)
+    assert torch.equal(fp[:, -1], footprint(torch.zeros(2, 3)))
+    assert fp[:, 0].all()  # 6 m back: x <= 38 m covers every row
+    x = S.EGO_GRID.x_max - (torch.arange(S.EGO_GRID.height) + 0.5) * S.EGO_GRID.res  # (H,) row centres [m]
+    for k in range(S.T_HIST):
+        reach = 32.0 + 1.5 * (S.T_HIST - 1 - k)  # [m] the window's far edge in frame k
+        assert torch.equal(fp[0, k], (x <= reach)[:, None].expand_as(fp[0, k])), k
+    # a turned vehicle: frame k's pose (x, y, yaw) in the current frame; the RSU's pose there, written out
+    g = torch.Generator().manual_seed(3)
+    rsu = torch.cat([torch.rand(4, 2, generator=g) * 40 - 20, torch.rand(4, 1, generator=g) * 6], 1)  # (B, 3)
+    past = torch.cat([torch.rand(4, S.T_HIST, 2, generator=g) * 8 - 8, torch.rand(4, S.T_HIST, 1, generator=g)], 2)
+    past[:, -1] = 0
+    c, s = torch.cos(past[..., 2]), torch.sin(past[..., 2])  # (B, T)
+    dx, dy = rsu[:, None, 0] - past[..., 0], rsu[:, None, 1] - past[..., 1]
+    in_k = torch.stack([c * dx + s * dy, -s * dx + c * dy, rsu[:, None, 2] - past[..., 2]], -1)  # (B, T, 3)
+    assert torch.equal(frame_footprints(rsu, past), footprint(in_k))
+    assert torch.equal(footprint(in_k)[:, 2], footprint(in_k[:, 2]))  # any leading shape, as per pose
+
+
+def test_black_out_per_frame_regions_equal_each_frame_on_its_own():
+    g = torch.Generator().manual_seed(2)
+    B, T, C, (H, W) = 2, S.T_HIST, len(S.EGO_CHANNELS), S.EGO_GRID.shape
+    bev = torch.randint(0, 256, (B, T, C, H, W), generator=g, dtype=torch.uint8)
+    region = torch.rand(B, T, H, W, generator=g) < 0.4
+    out = black_out(bev, region)
+    for k in range(T):
+        assert torch.equal(out[:, k:k + 1], black_out(bev[:, k:k + 1], region[:, k])), k
+    assert torch.equal(black_out(bev, region[:, 0]), black_out(bev, region[:, :1].expand(B, T, H, W)))
+
+
 def test_black_out_hides_road_users_inside_the_region_only():
     g = torch.Generator().manual_seed(1)
     B, T, C, (H, W) = 3, S.T_HIST, len(S.EGO_CHANNELS), S.EGO_GRID.shape
@@ -86,6 +130,7 @@ def test_objective_blacks_out_the_hit_samples_whose_rsu_is_valid(data):
     batch = collate([ds[i] for i in range(6)])
     batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
     batch["rsu_pose"] = torch.tensor([[10.0, 2.0, 0.3]] * 6)
+    batch["past_poses"] = _forward_motion(6, 4.0).clone()  # the window moves back through the history frames
     torch.manual_seed(0)
     planner = build_planner(load_planner_config("tiny")).eval()
     seen = []
@@ -98,8 +143,13 @@ def test_objective_blacks_out_the_hit_samples_whose_rsu_is_valid(data):
         _, _, out = obj(batch, 0.0, drop, blind)
         obs = {k: batch[k] for k in S.VEHICLE_OBS_KEYS}
         obs["rsu_valid"] = obs["rsu_valid"].masked_fill(drop[:, None], 0)
-        obs["bev"] = torch.where(hit[:, None, None, None, None], black_out(obs["bev"], footprint(obs["rsu_pose"])),
-                                 obs["bev"])
+        ref_bev = obs["bev"].clone()
+        for k in range(S.T_HIST):  # frame k is drawn 4 (T - 1 - k) m back: the RSU lies that much further ahead
+            window = footprint(torch.tensor([[10.0 + 4.0 * (S.T_HIST - 1 - k), 2.0, 0.3]]).expand(6, 3))
+            ref_bev[:, k:k + 1] = black_out(obs["bev"][:, k:k + 1], window)
+        # not the current frame's window in every frame: the vehicle's older rasters keep what lay behind it
+        assert not torch.equal(ref_bev[hit], black_out(obs["bev"], footprint(obs["rsu_pose"]))[hit])
+        obs["bev"] = torch.where(hit[:, None, None, None, None], ref_bev, obs["bev"])
         ref = planner(obs)
     assert torch.equal(seen[0], obs["bev"])  # the planner saw exactly the blacked-out rasters of the hit samples
     assert torch.equal(seen[0][~hit], batch["bev"][~hit]) and not torch.equal(seen[0][hit], batch["bev"][hit])
@@ -188,6 +238,26 @@ def test_shadow_only_where_the_rsu_sees_and_the_sample_is_picked():
     assert not shadow_regions(bev[:1], window[:1], torch.tensor([0.0]), ShadowConfig(p=1.0, max_half_angle=0.0)).any()
 
 
+def test_shadow_per_frame_window_counts_a_road_user_only_in_the_frames_it_covers():
+    """A window per history frame: an object pixel is a candidate's where its own frame's window covers it. The
+    same as the frame-wise masked rasters under an open window; a (B, H, W) window is that window in every frame."""
+    g = torch.Generator().manual_seed(4)
+    bev = _scene(4)
+    window = torch.rand(4, S.T_HIST, *G.shape, generator=g) < 0.7  # (B, T, H, W)
+    window[1] = False
+    window[1, 0] = True  # sample 1: only the oldest frame's road users
+    pick = torch.tensor([0.1, 0.5, 0.6, 0.9])
+    cfg = ShadowConfig(p=1.0)
+    got = shadow_regions(bev, window, pick, cfg)
+    masked = bev.clone()
+    masked[:, :, [VEH, VRU]] *= window[:, :, None].to(torch.uint8)
+    ref = shadow_regions(masked, torch.ones(4, *G.shape, dtype=torch.bool), pick, cfg)
+    assert torch.equal(got, ref) and got[1].any()
+    flat = window[:, 2]
+    assert torch.equal(shadow_regions(bev, flat, pick, cfg),
+                       shadow_regions(bev, flat[:, None].expand(-1, S.T_HIST, -1, -1), pick, cfg))
+
+
 @pytest.mark.parametrize("w", [1.0, 3.0, 100.0])
 def test_shadow_picks_a_vru_in_proportion_to_its_weight(w):
     N = 200
@@ -213,7 +283,8 @@ def test_objective_shadows_the_picked_samples_whose_rsu_is_valid(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(6)])
     batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
-    batch["rsu_pose"] = torch.zeros(6, 3)  # the RSU window covers the whole ego raster
+    batch["rsu_pose"] = torch.zeros(6, 3)  # the RSU window covers the ego raster, rows 0-4 aside (x > 32 m)
+    batch["past_poses"] = torch.zeros(6, S.T_HIST, 3)  # ... in every history frame
     batch["bev"] = torch.maximum(batch["bev"], _scene(6))  # road users to shadow in every sample
     torch.manual_seed(0)
     planner = build_planner(load_planner_config("tiny")).eval()
@@ -226,7 +297,7 @@ def test_objective_shadows_the_picked_samples_whose_rsu_is_valid(data):
     with torch.no_grad():
         _, parts, _ = obj(batch, 0.0, drop, shadow_pick=pick)
     hit = torch.tensor([True, False, False, True, False, True])
-    window = torch.ones(6, *G.shape, dtype=torch.bool)
+    window = footprint(torch.zeros(6, 3))  # (B, H, W)
     expect = black_out(batch["bev"], shadow_regions(batch["bev"], window, pick.masked_fill(drop, float("nan")), cfg))
     assert torch.equal(seen[0], expect)
     assert torch.equal(seen[0][~hit], batch["bev"][~hit]) and all(not torch.equal(seen[0][i], batch["bev"][i])

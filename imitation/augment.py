@@ -111,7 +111,8 @@ def footprint(pose: torch.Tensor, src: RasterGrid = S.RSU_GRID, dst: RasterGrid 
 
 def frame_footprints(rsu_pose: torch.Tensor, past_poses: torch.Tensor) -> torch.Tensor:
     """(B, T, H, W) bool: the RSU window in each ego history frame. Frame k of the ego raster is drawn at the
-    vehicle's pose k steps back (``past_poses[:, k]``, (B, T, 3) in the current frame), so the window it shares
+    vehicle's pose of its step, T - 1 - k steps back (``past_poses[:, k]``, (B, T, 3) in the current frame; the
+    observation of :mod:`d2p_rl.spaces`), so the window it shares
     with the static RSU is ``footprint`` of the RSU's pose in that frame; the current frame's is
     ``footprint(rsu_pose)`` (its row of ``past_poses`` is 0)."""
     return footprint(pose_in_frame(rsu_pose[:, None], past_poses))  # (B, T, H, W)

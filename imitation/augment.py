@@ -17,13 +17,14 @@ optimiser step from ``(seed, step, stream)`` so that a resumed or DDP run draws 
   dropout of this kind is the standard cure for a multi-sensor model that leans on one input (e.g.
   Neverova et al., ModDrop, 2016).
 - Ego shadow (``ImitateConfig.shadow``, :func:`shadow_regions`): the region-sized version of the blackout.
-  One road user the vehicle sees inside the RSU window (with its trail over the history frames) is put in
-  the shadow of an unseen occluder: every cell of the vehicle's raster behind it, within its bearing span
-  from the sensor, loses its road users and visibility, as line-of-sight occlusion looks in the env
-  (``envs.raster``: cells behind an occluder). The rest of the raster stays, so the planner keeps driving
-  from its own stream and has to take that one road user, which the expert's label still reacts to, from
-  the road stream. The whole-window blackout hides ~86 % of the object pixels of a sample and drove 14 DS
-  worse (results, session 15); a real occlusion hides one object and what is behind it.
+  One road user the vehicle sees inside the RSU window (with its trail over the history frames; each frame's own
+  window, :func:`frame_footprints`) is put in the shadow of an unseen occluder: every cell of the vehicle's
+  raster behind it, within its bearing span from the sensor, loses its road users and visibility, as
+  line-of-sight occlusion looks in the env (``envs.raster``: cells behind an occluder). The rest of the raster
+  stays, so the planner keeps driving from its own stream and has to take that one road user, which the
+  expert's label still reacts to, from the road stream. The whole-window blackout hides ~86 % of the object
+  pixels of a sample and drove 14 DS worse (results, session 15); a real occlusion hides one object and what is
+  behind it.
 
 - Counterfactual erasure (``ImitateConfig.counterfactual_rate``, :func:`erase_kind`): every road user of one
   kind (``vrus`` or ``vehicles``, the data's ``collect counterfactual=...``) is erased from both rasters, in
@@ -112,9 +113,9 @@ def footprint(pose: torch.Tensor, src: RasterGrid = S.RSU_GRID, dst: RasterGrid 
 def frame_footprints(rsu_pose: torch.Tensor, past_poses: torch.Tensor) -> torch.Tensor:
     """(B, T, H, W) bool: the RSU window in each ego history frame. Frame k of the ego raster is drawn at the
     vehicle's pose of its step, T - 1 - k steps back (``past_poses[:, k]``, (B, T, 3) in the current frame; the
-    observation of :mod:`d2p_rl.spaces`), so the window it shares
-    with the static RSU is ``footprint`` of the RSU's pose in that frame; the current frame's is
-    ``footprint(rsu_pose)`` (its row of ``past_poses`` is 0)."""
+    observation of :mod:`d2p_rl.spaces`), so the window it shares with the static RSU is ``footprint`` of the
+    RSU's pose in that frame, composed as the aligned merge does (``late.align_history``). The current frame's
+    is ``footprint(rsu_pose)`` (its row of ``past_poses`` is 0)."""
     return footprint(pose_in_frame(rsu_pose[:, None], past_poses))  # (B, T, H, W)
 
 

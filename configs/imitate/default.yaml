@@ -22,7 +22,7 @@
 # session 52, seeds 0-3 on the same data: D2P - `single` on `occlusion` +3.57 -> +6.20, SE over seeds 2.33; with -
 # without +2.63 (SE 3.00), within the noise at four seeds; `default` 77.15 -> 76.48; a training step 1.15x).
 # Over eight seeds of this recipe (0-4, 6-8; session 53): D2P - `single` on `occlusion` +5.80 (SE 1.71, t interval
-# [+1.76, +9.85]), `default` 75.73 on average, 21.1-25.9 min given the data.
+# [+1.76, +9.85]), `default` 75.73 on average; given the data 21.1-25.9 min at seeds 4 and 6-8, 22.8-27.1 at 0, 1, 3.
 model: [default, d2p_late, ego_aux, late_sync, late_align]
 data: default
 epochs: 4

@@ -25,7 +25,7 @@ from d2p_rl.imitation.augment import (
 from d2p_rl.imitation.dataset import ExpertDataset, collate
 from d2p_rl.imitation.train import ImitateConfig, Objective, imitate
 from d2p_rl.model import build_planner, load_planner_config
-from d2p_rl.model.warp import PoseWarp
+from d2p_rl.model.warp import PoseWarp, pose_in_frame
 
 
 def test_augment_mask_is_seeded_per_step_and_stream():
@@ -74,26 +74,36 @@ def _forward_motion(B: int, step: float) -> torch.Tensor:
 def test_frame_footprints_follow_the_vehicle_back_through_its_history():
     """The RSU at the ego origin: its window covers rows r >= 5 of the current frame (x <= 32 m). In a frame drawn
     6 m further back along the road the RSU lies at x = 6 m there, so its window (x in [-26, 38] m) covers the whole
-    ego raster; the current frame's is ``footprint(rsu_pose)``."""
+    ego raster (rows to x = 36 m); the current frame's is ``footprint(rsu_pose)``."""
     past = _forward_motion(2, 1.5)  # frame 0 drawn 6 m back, frame 3 1.5 m back
     fp = frame_footprints(torch.zeros(2, 3), past)  # (B, T, H, W)
     assert fp.shape == (2, S.T_HIST, *S.EGO_GRID.shape)
     assert torch.equal(fp[:, -1], footprint(torch.zeros(2, 3)))
-    assert fp[:, 0].all()  # 6 m back: x <= 38 m covers every row
     x = S.EGO_GRID.x_max - (torch.arange(S.EGO_GRID.height) + 0.5) * S.EGO_GRID.res  # (H,) row centres [m]
     for k in range(S.T_HIST):
         reach = 32.0 + 1.5 * (S.T_HIST - 1 - k)  # [m] the window's far edge in frame k
         assert torch.equal(fp[0, k], (x <= reach)[:, None].expand_as(fp[0, k])), k
-    # a turned vehicle: frame k's pose (x, y, yaw) in the current frame; the RSU's pose there, written out
+    # a turned vehicle: each cell centre of frame k, carried into the current frame with frame k's pose and from
+    # there into the RSU frame, lies inside the RSU window (|x|, |y| <= 32 m) exactly where the footprint says
     g = torch.Generator().manual_seed(3)
     rsu = torch.cat([torch.rand(4, 2, generator=g) * 40 - 20, torch.rand(4, 1, generator=g) * 6], 1)  # (B, 3)
     past = torch.cat([torch.rand(4, S.T_HIST, 2, generator=g) * 8 - 8, torch.rand(4, S.T_HIST, 1, generator=g)], 2)
     past[:, -1] = 0
-    c, s = torch.cos(past[..., 2]), torch.sin(past[..., 2])  # (B, T)
-    dx, dy = rsu[:, None, 0] - past[..., 0], rsu[:, None, 1] - past[..., 1]
-    in_k = torch.stack([c * dx + s * dy, -s * dx + c * dy, rsu[:, None, 2] - past[..., 2]], -1)  # (B, T, 3)
-    assert torch.equal(frame_footprints(rsu, past), footprint(in_k))
-    assert torch.equal(footprint(in_k)[:, 2], footprint(in_k[:, 2]))  # any leading shape, as per pose
+    fp = frame_footprints(rsu, past)  # (B, T, H, W)
+    xy = torch.from_numpy(S.EGO_GRID.cell_centres())  # (H, W, 2) [m] in frame k
+    rot = lambda a: torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=torch.float64)  # noqa: E731
+    mismatch = 0.0
+    for b in range(4):
+        for k in range(S.T_HIST):
+            x_k, y_k, yaw_k = past[b, k].double().tolist()
+            now = xy @ rot(yaw_k).T + torch.tensor([x_k, y_k], dtype=torch.float64)  # (H, W, 2) current frame
+            x_r, y_r, yaw_r = rsu[b].double().tolist()
+            in_rsu = (now - torch.tensor([x_r, y_r], dtype=torch.float64)) @ rot(yaw_r)  # (H, W, 2) RSU frame
+            inside = (in_rsu.abs() <= S.RSU_GRID.x_max).all(-1)  # (H, W)
+            assert inside.any() and (~inside).any(), (b, k)
+            mismatch = max(mismatch, (inside != fp[b, k]).double().mean().item())
+    assert mismatch < 1e-3  # cells exactly on the window edge may round either way
+    assert torch.equal(fp[:, 2], footprint(pose_in_frame(rsu, past[:, 2])))  # any leading shape, as per pose
 
 
 def test_black_out_per_frame_regions_equal_each_frame_on_its_own():
@@ -246,13 +256,17 @@ def test_shadow_per_frame_window_counts_a_road_user_only_in_the_frames_it_covers
     window = torch.rand(4, S.T_HIST, *G.shape, generator=g) < 0.7  # (B, T, H, W)
     window[1] = False
     window[1, 0] = True  # sample 1: only the oldest frame's road users
-    pick = torch.tensor([0.1, 0.5, 0.6, 0.9])
+    pick = torch.tensor([0.1, 0.1, 0.6, 0.9])  # sample 1: the pedestrian (candidates in raster order: it, the car)
     cfg = ShadowConfig(p=1.0)
     got = shadow_regions(bev, window, pick, cfg)
     masked = bev.clone()
     masked[:, :, [VEH, VRU]] *= window[:, :, None].to(torch.uint8)
     ref = shadow_regions(masked, torch.ones(4, *G.shape, dtype=torch.bool), pick, cfg)
     assert torch.equal(got, ref) and got[1].any()
+    # the pedestrian walks left over the frames: with only frame 0 in the window its shadow covers its frame-0
+    # position alone, narrower than the shadow of its whole trail under any frame's window
+    trail = shadow_regions(bev[1:2], window[1:2].any(1), pick[1:2], cfg)[0]
+    assert got[1].sum() < trail.sum() and not (got[1] & ~trail).any()
     flat = window[:, 2]
     assert torch.equal(shadow_regions(bev, flat, pick, cfg),
                        shadow_regions(bev, flat[:, None].expand(-1, S.T_HIST, -1, -1), pick, cfg))
@@ -283,8 +297,10 @@ def test_objective_shadows_the_picked_samples_whose_rsu_is_valid(data):
     ds = ExpertDataset(data, min_future=10)
     batch = collate([ds[i] for i in range(6)])
     batch["rsu_valid"] = torch.ones_like(batch["rsu_valid"])
-    batch["rsu_pose"] = torch.zeros(6, 3)  # the RSU window covers the ego raster, rows 0-4 aside (x > 32 m)
-    batch["past_poses"] = torch.zeros(6, S.T_HIST, 3)  # ... in every history frame
+    batch["rsu_pose"] = torch.zeros(6, 3)  # the RSU window covers the ego raster, rows 0-4 aside (x > 32 m) ...
+    batch["past_poses"] = _forward_motion(6, 4.0).clone()  # ... and the whole raster in the older frames
+    r, c = _cell(34.0, 6.0)  # a pedestrian only in the oldest frame, beyond the current window's x = 32 m
+    batch["bev"][:, 0, VRU, r, c] = 255
     batch["bev"] = torch.maximum(batch["bev"], _scene(6))  # road users to shadow in every sample
     torch.manual_seed(0)
     planner = build_planner(load_planner_config("tiny")).eval()
@@ -297,9 +313,13 @@ def test_objective_shadows_the_picked_samples_whose_rsu_is_valid(data):
     with torch.no_grad():
         _, parts, _ = obj(batch, 0.0, drop, shadow_pick=pick)
     hit = torch.tensor([True, False, False, True, False, True])
-    window = footprint(torch.zeros(6, 3))  # (B, H, W)
+    window = torch.stack([footprint(torch.tensor([[4.0 * (S.T_HIST - 1 - k), 0.0, 0.0]]).expand(6, 3))
+                          for k in range(S.T_HIST)], 1)  # (B, T, H, W): frame k drawn 4 (T - 1 - k) m back
     expect = black_out(batch["bev"], shadow_regions(batch["bev"], window, pick.masked_fill(drop, float("nan")), cfg))
     assert torch.equal(seen[0], expect)
+    current = footprint(torch.zeros(6, 3))  # (B, H, W) the current frame's window in every frame: not what it saw
+    assert not torch.equal(seen[0], black_out(batch["bev"], shadow_regions(
+        batch["bev"], current, pick.masked_fill(drop, float("nan")), cfg)))
     assert torch.equal(seen[0][~hit], batch["bev"][~hit]) and all(not torch.equal(seen[0][i], batch["bev"][i])
                                                                   for i in np.flatnonzero(hit.numpy()))
     assert float(parts["augment/shadowed"]) == pytest.approx(3 / 6)

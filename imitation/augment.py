@@ -51,14 +51,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy import ndimage
 
 from d2p_rl import spaces as S
 from d2p_rl.config import check_range
 from d2p_rl.envs.raster import VELOCITY_ZERO
 from d2p_rl.geometry import RasterGrid, wrap_angle
-from d2p_rl.model.warp import pose_in_frame, pose_to_theta
+from d2p_rl.model.warp import pose_in_frame, sampling_grid
 
 RSU_DROPOUT_STREAM = 0x52535544  # the random streams of augment_mask, one per augmentation
 EGO_BLACKOUT_STREAM = 0x45474F42
@@ -105,8 +104,7 @@ def footprint(pose: torch.Tensor, src: RasterGrid = S.RSU_GRID, dst: RasterGrid 
     :mod:`d2p_rl.model.warp`)."""
     lead = pose.shape[:-1]
     flat = pose.reshape(-1, 3).float()  # (N, 3)
-    theta = pose_to_theta(flat, src, dst)  # (N, 2, 3)
-    grid = F.affine_grid(theta, [flat.shape[0], 1, dst.height, dst.width], align_corners=False)  # (N, H, W, 2)
+    grid = sampling_grid(flat, src, dst, dst.shape)  # (N, H, W, 2) in src coords, as the planner's warp reads them
     return (grid.abs() <= 1.0).all(-1).reshape(*lead, dst.height, dst.width)  # (..., H, W)
 
 
@@ -119,13 +117,17 @@ def frame_footprints(rsu_pose: torch.Tensor, past_poses: torch.Tensor) -> torch.
     return footprint(pose_in_frame(rsu_pose[:, None], past_poses))  # (B, T, H, W)
 
 
+def per_frame(mask: torch.Tensor) -> torch.Tensor:
+    """(B, T or 1, H, W): a mask given for every frame at once (B, H, W), or per frame (B, T, H, W), in the
+    shape that broadcasts over the history frames."""
+    return mask[:, None] if mask.dim() == 3 else mask
+
+
 def black_out(bev: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
     """Ego rasters (B, T, C, H, W) uint8 with ``region`` made occluded: (B, H, W) bool in every frame, or
     (B, T, H, W) per frame. Object layers 0, velocity layers "no object", visibility 0; the static layers
     (drivable area, lanes, route) stay. Returns a new tensor."""
-    if region.dim() == 3:
-        region = region[:, None]  # (B, 1, H, W)
-    hide = region[:, :, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, T or 1, C, H, W)
+    hide = per_frame(region)[:, :, None] & _HIDDEN.to(bev.device)[:, None, None]  # (B, T or 1, C, H, W)
     return torch.where(hide, _FILL.to(bev.device)[:, None, None], bev)  # (B, T, C, H, W)
 
 
@@ -203,8 +205,7 @@ def shadow_regions(bev: torch.Tensor, window: torch.Tensor, pick: torch.Tensor, 
         return torch.from_numpy(out).to(bev.device)
     sel = torch.from_numpy(rows).to(bev.device)
     layers = [bev.select(2, S.EGO_CHANNELS.index(c)).index_select(0, sel) for c in OBJECT_CHANNELS]  # (b, T, H, W)
-    win = window.to(bev.device).index_select(0, sel)  # (b, H, W) or (b, T, H, W)
-    win = win[:, None, None] if win.dim() == 3 else win[:, None]  # (b, 1, 1 or T, H, W)
+    win = per_frame(window.to(bev.device).index_select(0, sel))[:, None]  # (b, 1, T or 1, H, W)
     # object pixels inside the window, of any frame, per object layer: (b, 2, H, W)
     trails = ((torch.stack(layers, 1) > 0) & win).any(2).cpu().numpy()
     occ, vru = trails.any(1), trails[:, OBJECT_CHANNELS.index("vrus")]  # (b, H, W) the trails; those of VRUs
